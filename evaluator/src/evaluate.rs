@@ -1,0 +1,129 @@
+//! The batched evaluator: a world and a domain, checked once; then batches of teams in,
+//! per-agent rewards out. Evaluation is a pure function of (world, weights, failures, kind).
+
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+use crate::reward::{PoiView, RewardEngine};
+use crate::rollout::Rollout;
+use crate::trajectory::Trajectory;
+use crate::world::World;
+
+/// A batch of teams to evaluate in one world.
+#[derive(Clone, Copy, Debug)]
+pub struct Batch<'a> {
+    /// `teams x n_rovers x n_weights`, team-major then rover-major.
+    pub weights: &'a [f32],
+    /// Rovers that have failed (never move), one flag per rover; the same for every team.
+    pub failed: &'a [bool],
+    pub kind: RewardKind,
+}
+
+/// Why a batch cannot be evaluated. Checked before any work starts.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum BatchError {
+    /// The weight block is not a whole number of teams.
+    #[error("weights: {len} numbers is not a multiple of {per_team} (rovers x weights per policy)")]
+    RaggedWeights { len: usize, per_team: usize },
+    /// `failed` does not have one flag per rover.
+    #[error("failed: {len} flags for a team of {n_rovers}")]
+    FailedMask { len: usize, n_rovers: usize },
+    /// A weight is NaN or infinite.
+    #[error("weights: team {team}, rover {rover}, weight {weight} is not finite")]
+    NonFinite { team: usize, rover: usize, weight: usize },
+    /// `out` does not have one slot per agent.
+    #[error("out: {len} slots for {agents} agents")]
+    OutputSize { len: usize, agents: usize },
+}
+
+/// Evaluates teams in one world. Cheap to clone: one per thread or process.
+#[derive(Clone, Debug)]
+pub struct Evaluator {
+    domain: Domain,
+    world: World,
+    rollout: Rollout,
+    rewards: RewardEngine,
+    trajectory: Trajectory,
+}
+
+impl Evaluator {
+    /// An evaluator of `domain` in `world` (which must have been drawn for `domain`).
+    pub fn new(domain: &Domain, world: World) -> Evaluator {
+        assert_eq!(world.n_rovers(), domain.n_rovers(), "world drawn for another domain");
+        assert_eq!(world.n_pois(), domain.n_pois, "world drawn for another domain");
+        Evaluator {
+            domain: domain.clone(),
+            trajectory: Trajectory::new(domain.n_rovers(), domain.n_states()),
+            world,
+            rollout: Rollout::new(),
+            rewards: RewardEngine::new(),
+        }
+    }
+
+    /// An evaluator of the world drawn for the trial seeded `seed`.
+    pub fn for_seed(domain: &Domain, seed: u64) -> Evaluator {
+        Evaluator::new(domain, World::generate(domain, seed))
+    }
+
+    pub fn domain(&self) -> &Domain {
+        &self.domain
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// Numbers in one team's weight block.
+    pub fn team_len(&self) -> usize {
+        self.domain.n_rovers() * self.domain.n_weights()
+    }
+
+    /// Checks a batch once; [`Evaluator::evaluate`] then cannot fail.
+    pub fn check(&self, batch: &Batch<'_>, out_len: usize) -> Result<usize, BatchError> {
+        let n = self.domain.n_rovers();
+        let per_team = self.team_len();
+        if batch.weights.len() % per_team != 0 {
+            return Err(BatchError::RaggedWeights { len: batch.weights.len(), per_team });
+        }
+        if batch.failed.len() != n {
+            return Err(BatchError::FailedMask { len: batch.failed.len(), n_rovers: n });
+        }
+        let teams = batch.weights.len() / per_team;
+        if out_len != teams * n {
+            return Err(BatchError::OutputSize { len: out_len, agents: teams * n });
+        }
+        if let Some(k) = batch.weights.iter().position(|w| !w.is_finite()) {
+            let nw = self.domain.n_weights();
+            return Err(BatchError::NonFinite { team: k / per_team, rover: (k % per_team) / nw, weight: k % nw });
+        }
+        Ok(teams)
+    }
+
+    /// Evaluates every team of `batch` into `out` (`teams x n_rovers`).
+    pub fn evaluate(&mut self, batch: &Batch<'_>, out: &mut [AgentOutcome]) -> Result<(), BatchError> {
+        self.check(batch, out.len())?;
+        let n = self.domain.n_rovers();
+        for (weights, agents) in batch.weights.chunks_exact(self.team_len()).zip(out.chunks_exact_mut(n)) {
+            self.evaluate_team(weights, batch.failed, batch.kind, agents);
+        }
+        Ok(())
+    }
+
+    /// Evaluates one team (weights already checked); the trajectory stays available through
+    /// [`Evaluator::trajectory`] until the next evaluation.
+    pub fn evaluate_team(
+        &mut self,
+        weights: &[f32],
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> f32 {
+        self.rollout.run(&self.domain, &self.world, weights, failed, &mut self.trajectory);
+        let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
+        self.rewards.score(pois, &self.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
+    }
+
+    /// The trajectory of the last team evaluated.
+    pub fn trajectory(&self) -> &Trajectory {
+        &self.trajectory
+    }
+}

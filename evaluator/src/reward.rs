@@ -1,0 +1,440 @@
+//! G, D and D++ on a recorded trajectory (SPEC sections 2-3), the fast path.
+//!
+//! One pass over the trajectory builds, for every (POI, counted state), the closest
+//! `req[tau] + 1` observers of each type (clamped distance and rover id) and the observer
+//! counts, and for every rover the list of (POI, state) pairs it observes. Then:
+//! - `G(z)` is the sum over POIs of the time aggregate of the per-state observation values.
+//! - A counterfactual that removes or copies rover `i` changes only the (POI, state) pairs
+//!   rover `i` observes (copies stand at rover `i`'s position, so they observe exactly where it
+//!   does), so `G(z')` re-aggregates only the POIs rover `i` ever observes.
+//! - A POI of type `tau` uses at most `req[tau]` copies of type `tau`, and rover `i` itself
+//!   stands with its copies, so `G(z_+nvec,i)` depends on `nvec` only through
+//!   `min(nvec[tau], cap[tau])`; the D++ sweep computes each distinct value once.
+//!
+//! Sums run in the same order as in [`crate::reference`] (types in order, distances ascending
+//! within a type; POIs in order; states in order).
+
+use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardParams, TimeAggregation};
+
+use crate::trajectory::Trajectory;
+
+/// POIs as parallel slices.
+#[derive(Clone, Copy, Debug)]
+pub struct PoiView<'a> {
+    pub x: &'a [f32],
+    pub y: &'a [f32],
+    pub value: &'a [f32],
+}
+
+impl PoiView<'_> {
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+}
+
+/// One (POI, state) pair a rover observes.
+#[derive(Clone, Copy, Debug)]
+struct Sighting {
+    poi: u32,
+    state: u32,
+    /// The rover's distance, clamped to at least `d_min`.
+    distance: f32,
+}
+
+/// A change to the team, applied to one (POI, state) pair.
+#[derive(Clone, Copy, Debug)]
+enum Change<'a> {
+    None,
+    /// Rover `rover` of type `ty` removed.
+    Remove {
+        rover: u32,
+        ty: usize,
+    },
+    /// `copies[tau]` extra rovers of type `tau` at clamped distance `distance`.
+    Add {
+        copies: &'a [u32],
+        distance: f32,
+    },
+}
+
+/// Reusable state of the fast reward computation. Build once, call [`RewardEngine::score`]
+/// per team; steady state allocates nothing.
+#[derive(Clone, Debug, Default)]
+pub struct RewardEngine {
+    requirements: Vec<u32>,
+    /// Start of each type's slots within one (POI, state) block.
+    slot_start: Vec<usize>,
+    slots: usize,
+    /// The counted states.
+    states: Vec<usize>,
+    /// Per (POI, state): closest observers of each type, ascending.
+    top_distance: Vec<f32>,
+    top_rover: Vec<u32>,
+    /// Per (POI, state, type): observers within the radius.
+    count: Vec<u32>,
+    /// Per (POI, state): observation value of the real team.
+    base_obs: Vec<f32>,
+    /// Per POI: time aggregate of the real team.
+    base_poi: Vec<f32>,
+    /// Per rover: the (POI, state) pairs it observes, ordered by POI, then state.
+    sightings: Vec<Vec<Sighting>>,
+    scratch_poi: Vec<f32>,
+    composition: Vec<u32>,
+    partners: Vec<u32>,
+    full: Vec<u32>,
+    cap: Vec<u32>,
+    capped: Vec<u32>,
+    cache_keys: Vec<u32>,
+    cache_values: Vec<f32>,
+}
+
+impl RewardEngine {
+    pub fn new() -> RewardEngine {
+        RewardEngine::default()
+    }
+
+    /// Scores one recorded team: `out[j]` receives rover `j`'s rewards under `kind` (and the
+    /// kinds it includes). `rover_types[j] < params.requirements.len()` is the caller's
+    /// contract (checked at input validation).
+    pub fn score(
+        &mut self,
+        pois: PoiView<'_>,
+        traj: &Trajectory,
+        rover_types: &[u8],
+        params: &RewardParams,
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> f32 {
+        let n = traj.n_rovers;
+        debug_assert_eq!(rover_types.len(), n);
+        debug_assert_eq!(out.len(), n);
+        debug_assert!(rover_types.iter().all(|&t| (t as usize) < params.n_types()));
+        let g = self.build(pois, traj, rover_types, params);
+        for (i, agent) in out.iter_mut().enumerate() {
+            *agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
+            if kind == RewardKind::G || self.sightings[i].is_empty() {
+                // A rover that never observes a POI changes no counterfactual: D = 0 and
+                // every D++^n = 0, so Algorithm 3/4 returns D with c_i = 0.
+                continue;
+            }
+            let ty = rover_types[i] as usize;
+            let without = self.counterfactual(i, pois, params, Change::Remove { rover: i as u32, ty });
+            agent.d = g - without;
+            agent.g_computed = 2;
+            if kind == RewardKind::Dpp {
+                let (dpp, c, computed) = self.dpp(i, ty, g, agent.d, pois, params);
+                agent.dpp = dpp;
+                agent.c = c;
+                agent.g_calls = kind.logical_g_calls(c);
+                agent.g_computed += computed;
+            }
+        }
+        g
+    }
+
+    /// Builds the observer lists and returns `G(z)`.
+    fn build(&mut self, pois: PoiView<'_>, traj: &Trajectory, rover_types: &[u8], params: &RewardParams) -> f32 {
+        let n = traj.n_rovers;
+        let n_types = params.n_types();
+        self.requirements.clear();
+        self.requirements.extend_from_slice(&params.requirements);
+        self.slot_start.clear();
+        let mut slots = 0;
+        for &need in &params.requirements {
+            self.slot_start.push(slots);
+            slots += need as usize + 1;
+        }
+        self.slots = slots;
+        self.states.clear();
+        let last = traj.n_states - 1;
+        match params.time_aggregation {
+            TimeAggregation::Final => self.states.push(last),
+            TimeAggregation::Max | TimeAggregation::Sum => {
+                let first = if params.include_initial { 0 } else { 1 };
+                self.states.extend(first..=last);
+            }
+        }
+        let n_states = self.states.len();
+        let blocks = pois.len() * n_states;
+        self.top_distance.resize(blocks * slots, 0.0);
+        self.top_rover.resize(blocks * slots, 0);
+        self.count.clear();
+        self.count.resize(blocks * n_types, 0);
+        self.base_obs.resize(blocks, 0.0);
+        self.base_poi.resize(pois.len(), 0.0);
+        self.sightings.resize_with(n, Vec::new);
+        for list in &mut self.sightings {
+            list.clear();
+        }
+        self.composition.clear();
+        self.composition.resize(n_types, 0);
+        for &ty in rover_types {
+            self.composition[ty as usize] += 1;
+        }
+        let radius = params.observation_radius;
+        for p in 0..pois.len() {
+            let (px, py) = (pois.x[p], pois.y[p]);
+            for (si, &t) in self.states.iter().enumerate() {
+                let block = p * n_states + si;
+                let (xs, ys) = traj.state(t);
+                for j in 0..n {
+                    let (dx, dy) = (xs[j] - px, ys[j] - py);
+                    let distance = (dx * dx + dy * dy).sqrt();
+                    if distance < radius {
+                        let distance = distance.max(params.min_distance);
+                        let ty = rover_types[j] as usize;
+                        let counted = &mut self.count[block * n_types + ty];
+                        let len = (*counted as usize).min(self.requirements[ty] as usize + 1);
+                        *counted += 1;
+                        let start = block * slots + self.slot_start[ty];
+                        insert_sorted(
+                            &mut self.top_distance[start..start + self.requirements[ty] as usize + 1],
+                            &mut self.top_rover[start..start + self.requirements[ty] as usize + 1],
+                            len,
+                            distance,
+                            j as u32,
+                        );
+                        self.sightings[j].push(Sighting { poi: p as u32, state: si as u32, distance });
+                    }
+                }
+                self.base_obs[block] = self.observation(block, pois.value[p], params, Change::None);
+            }
+            let values = &self.base_obs[p * n_states..(p + 1) * n_states];
+            self.base_poi[p] = aggregate_time(params.time_aggregation, values.iter().copied());
+        }
+        self.base_poi.iter().sum()
+    }
+
+    /// The observation value of one (POI, state) block under `change`.
+    #[inline]
+    fn observation(&self, block: usize, value: f32, params: &RewardParams, change: Change<'_>) -> f32 {
+        let n_types = self.requirements.len();
+        let mut sum = 0.0f32;
+        for ty in 0..n_types {
+            let need = self.requirements[ty] as usize;
+            if need == 0 {
+                continue;
+            }
+            let count = self.count[block * n_types + ty] as usize;
+            let start = block * self.slots + self.slot_start[ty];
+            let stored = count.min(need + 1);
+            let distances = &self.top_distance[start..start + stored];
+            match change {
+                Change::None => {
+                    if count < need {
+                        return 0.0;
+                    }
+                    for &d in &distances[..need] {
+                        sum += d;
+                    }
+                }
+                Change::Remove { rover, ty: removed_ty } if removed_ty == ty => {
+                    if count - 1 < need {
+                        return 0.0;
+                    }
+                    let rovers = &self.top_rover[start..start + stored];
+                    let mut taken = 0;
+                    for (&d, &r) in distances.iter().zip(rovers) {
+                        if taken == need {
+                            break;
+                        }
+                        if r != rover {
+                            sum += d;
+                            taken += 1;
+                        }
+                    }
+                }
+                Change::Remove { .. } => {
+                    if count < need {
+                        return 0.0;
+                    }
+                    for &d in &distances[..need] {
+                        sum += d;
+                    }
+                }
+                Change::Add { copies, distance } => {
+                    let extra = copies[ty] as usize;
+                    if count + extra < need {
+                        return 0.0;
+                    }
+                    // The `need` smallest of the stored observers merged with `extra` copies
+                    // at `distance`; originals first among equals, as a stable sort would.
+                    let (mut a, mut left) = (0, extra);
+                    for _ in 0..need {
+                        if a < stored && (left == 0 || distances[a] <= distance) {
+                            sum += distances[a];
+                            a += 1;
+                        } else {
+                            sum += distance;
+                            left -= 1;
+                        }
+                    }
+                }
+            }
+        }
+        match params.distance_aggregation {
+            DistanceAggregation::Mean => value / (sum / params.total_required() as f32),
+            DistanceAggregation::Sum => value / sum,
+        }
+    }
+
+    /// `G(z')` for the team changed by `change` applied wherever rover `i` observes.
+    fn counterfactual(&mut self, i: usize, pois: PoiView<'_>, params: &RewardParams, change: Change<'_>) -> f32 {
+        let n_states = self.states.len();
+        let mut scratch = std::mem::take(&mut self.scratch_poi);
+        scratch.clear();
+        scratch.extend_from_slice(&self.base_poi);
+        let sightings = &self.sightings[i];
+        let mut k = 0;
+        while k < sightings.len() {
+            let p = sightings[k].poi as usize;
+            let mut next = k;
+            let values = (0..n_states).map(|si| {
+                let block = p * n_states + si;
+                if next < sightings.len() && sightings[next].poi as usize == p && sightings[next].state as usize == si {
+                    let seen = sightings[next];
+                    next += 1;
+                    let change = match change {
+                        Change::Add { copies, .. } => Change::Add { copies, distance: seen.distance },
+                        other => other,
+                    };
+                    self.observation(block, pois.value[p], params, change)
+                } else {
+                    self.base_obs[block]
+                }
+            });
+            scratch[p] = aggregate_time(params.time_aggregation, values);
+            while k < sightings.len() && sightings[k].poi as usize == p {
+                k += 1;
+            }
+        }
+        let total = scratch.iter().sum();
+        self.scratch_poi = scratch;
+        total
+    }
+
+    /// Algorithm 3 (one type) or 4 (several) for rover `i`: `(reward, c_i, G computed)`.
+    fn dpp(
+        &mut self,
+        i: usize,
+        ty: usize,
+        g: f32,
+        d: f32,
+        pois: PoiView<'_>,
+        params: &RewardParams,
+    ) -> (f32, u32, u32) {
+        let n_rovers: u32 = self.composition.iter().sum();
+        if n_rovers == 1 {
+            return (d, 0, 0);
+        }
+        let n_types = self.requirements.len();
+        self.cap.clear();
+        self.cap.extend(self.requirements.iter().enumerate().map(|(tau, &need)| {
+            // Rover i stands with its own-type copies, so one fewer of them can matter.
+            if tau == ty { need.saturating_sub(1) } else { need }
+        }));
+        self.cache_keys.clear();
+        self.cache_values.clear();
+        let mut full = std::mem::take(&mut self.full);
+        full.clear();
+        full.extend(self.composition.iter().enumerate().map(|(tau, &have)| have - (tau == ty) as u32));
+        let full_value = (self.with_partners(i, &full, pois, params) - g) / (n_rovers - 1) as f32;
+        self.full = full;
+        if full_value <= d {
+            return (d, 0, self.cache_values.len() as u32);
+        }
+        let mut partners = std::mem::take(&mut self.partners);
+        partners.clear();
+        partners.resize(n_types, 0);
+        let mut c = 0u32;
+        let result = 'sweep: loop {
+            for tau in 0..n_types {
+                partners[tau] += 1;
+                c += 1;
+                let value = (self.with_partners(i, &partners, pois, params) - g) / c as f32;
+                if value > d {
+                    break 'sweep value;
+                }
+                if c == n_rovers - 1 {
+                    break 'sweep d;
+                }
+            }
+        };
+        self.partners = partners;
+        (result, c, self.cache_values.len() as u32)
+    }
+
+    /// `G(z_+partners,i)`, computed once per distinct saturated partner vector.
+    fn with_partners(&mut self, i: usize, partners: &[u32], pois: PoiView<'_>, params: &RewardParams) -> f32 {
+        let n_types = partners.len();
+        let mut capped = std::mem::take(&mut self.capped);
+        capped.clear();
+        capped.extend(partners.iter().zip(&self.cap).map(|(&n, &cap)| n.min(cap)));
+        let hit = self.cache_keys.chunks_exact(n_types).position(|key| key == capped.as_slice());
+        let value = match hit {
+            Some(k) => self.cache_values[k],
+            None => {
+                let value = self.counterfactual(i, pois, params, Change::Add { copies: &capped, distance: 0.0 });
+                self.cache_keys.extend_from_slice(&capped);
+                self.cache_values.push(value);
+                value
+            }
+        };
+        self.capped = capped;
+        value
+    }
+}
+
+/// Inserts `(distance, rover)` into the ascending prefix `distances[..len]`, keeping at most
+/// `distances.len()` entries; equal distances keep their arrival order.
+#[inline]
+fn insert_sorted(distances: &mut [f32], rovers: &mut [u32], len: usize, distance: f32, rover: u32) {
+    let capacity = distances.len();
+    let mut pos = len;
+    while pos > 0 && distances[pos - 1] > distance {
+        pos -= 1;
+    }
+    if pos >= capacity {
+        return;
+    }
+    let end = len.min(capacity - 1);
+    let mut k = end;
+    while k > pos {
+        distances[k] = distances[k - 1];
+        rovers[k] = rovers[k - 1];
+        k -= 1;
+    }
+    distances[pos] = distance;
+    rovers[pos] = rover;
+}
+
+/// Aggregates one POI's per-state values over time.
+#[inline]
+fn aggregate_time(aggregation: TimeAggregation, values: impl Iterator<Item = f32>) -> f32 {
+    match aggregation {
+        TimeAggregation::Max => values.fold(0.0f32, f32::max),
+        TimeAggregation::Final | TimeAggregation::Sum => values.sum(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn insert_sorted_keeps_the_smallest_in_order() {
+        let mut d = [0.0f32; 3];
+        let mut r = [0u32; 3];
+        let mut len = 0;
+        for (k, x) in [5.0, 1.0, 3.0, 1.0, 0.5, 9.0].into_iter().enumerate() {
+            insert_sorted(&mut d, &mut r, len, x, k as u32);
+            len = (len + 1).min(3);
+        }
+        assert_eq!(d, [0.5, 1.0, 1.0]);
+        assert_eq!(r, [4, 1, 3]);
+    }
+}

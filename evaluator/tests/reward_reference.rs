@@ -1,0 +1,191 @@
+//! The fast reward path equals the line-by-line reference.
+
+mod common;
+
+use common::{Case, close};
+use proptest::prelude::*;
+use stepstone_shared::{DistanceAggregation, RewardKind, RewardParams, TimeAggregation};
+
+/// Random cases; with `snap`, coordinates sit on a 0.5 grid so that ties, several rovers at one
+/// point, distances under `d_min` and distances exactly at the radius come up often (and are
+/// computed exactly in both `f32` and `f64`).
+fn case() -> impl Strategy<Value = Case> {
+    (1usize..=3, 1usize..=9, 1usize..=6, 1usize..=5, any::<bool>()).prop_flat_map(
+        |(n_types, n, n_pois, n_states, snap)| {
+            let coord = move || (0.0f32..12.0).prop_map(move |v| if snap { (v * 2.0).round() / 2.0 } else { v });
+            (
+                prop::collection::vec(0..n_types as u8, n),
+                prop::collection::vec(0u32..=3, n_types),
+                prop::collection::vec((coord(), coord(), 1u32..=10), n_pois),
+                prop::collection::vec(prop::collection::vec((coord(), coord()), n), n_states),
+                (
+                    any::<bool>(),
+                    0usize..3,
+                    any::<bool>(),
+                    prop::sample::select(vec![4.0f32, 2.5]),
+                    prop::sample::select(vec![1.0f32, 0.5]),
+                ),
+            )
+                .prop_map(
+                    |(types, mut requirements, pois, states, (initial, time, dist, radius, d_min))| {
+                        if requirements.iter().sum::<u32>() == 0 {
+                            requirements[0] = 1;
+                        }
+                        Case {
+                            pois: pois.into_iter().map(|(x, y, v)| (x, y, v as f32)).collect(),
+                            states: states.into_iter().map(|s| s.into_iter().map(|(x, y)| [x, y]).collect()).collect(),
+                            types,
+                            params: RewardParams {
+                                requirements,
+                                observation_radius: radius,
+                                min_distance: d_min,
+                                include_initial: initial,
+                                time_aggregation: [TimeAggregation::Max, TimeAggregation::Final, TimeAggregation::Sum]
+                                    [time],
+                                distance_aggregation: if dist {
+                                    DistanceAggregation::Mean
+                                } else {
+                                    DistanceAggregation::Sum
+                                },
+                            },
+                        }
+                    },
+                )
+        },
+    )
+}
+
+fn assert_matches_reference(case: &Case) -> Result<(), TestCaseError> {
+    let (g, fast) = case.fast(RewardKind::Dpp);
+    let reference = case.reference();
+    let g_ref = reference[0].g;
+    prop_assert!(close(g, g_ref, g_ref), "G {g} vs {g_ref}");
+    for (i, (f, r)) in fast.iter().zip(&reference).enumerate() {
+        prop_assert!(close(f.d, r.d, g_ref), "rover {i}: D {} vs {}", f.d, r.d);
+        prop_assert_eq!(f.c, r.c, "rover {}: c (fast {:?}, reference {:?})", i, f, r);
+        prop_assert!(close(f.dpp, r.dpp, g_ref), "rover {i}: Dpp {} vs {}", f.dpp, r.dpp);
+        prop_assert_eq!(f.g_calls, r.c + 3);
+    }
+    // Asking for less gives the same numbers for what was asked.
+    let (_, only_d) = case.fast(RewardKind::D);
+    let (_, only_g) = case.fast(RewardKind::G);
+    for ((a, d), g) in fast.iter().zip(&only_d).zip(&only_g) {
+        prop_assert_eq!(a.d, d.d);
+        prop_assert_eq!(a.g, g.g);
+        prop_assert_eq!((d.g_calls, g.g_calls), (2, 1));
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(4000))]
+    #[test]
+    fn fast_rewards_equal_the_reference(case in case()) {
+        assert_matches_reference(&case)?;
+    }
+}
+
+fn homogeneous(coupling: u32, pois: Vec<(f32, f32, f32)>, states: Vec<Vec<[f32; 2]>>) -> Case {
+    let n = states[0].len();
+    Case { pois, states, types: vec![0; n], params: RewardParams::with_coupling(coupling) }
+}
+
+/// The toy case of the peers note: one rover at distance 2 from a POI of value 6, coupling 3,
+/// three others far away: `Dpp^2 = (6/2 - 0) / 2 = 1.5`, `c_i = 2`.
+#[test]
+fn regression_peers_toy_case() {
+    let state = vec![[2.0, 0.0], [50.0, 50.0], [60.0, 50.0], [70.0, 50.0]];
+    let case = homogeneous(3, vec![(0.0, 0.0, 6.0)], vec![state.clone(), state]);
+    let (g, out) = case.fast(RewardKind::Dpp);
+    assert_eq!(g, 0.0);
+    assert_eq!((out[0].d, out[0].dpp, out[0].c, out[0].g_calls), (0.0, 1.5, 2, 5));
+    // The far rovers observe nothing: D, with no partners.
+    assert_eq!((out[1].dpp, out[1].c, out[1].g_calls), (0.0, 0, 3));
+    assert_eq!(case.reference()[0].dpp, 1.5);
+}
+
+/// Regression for trajectories recorded by appending one mutable state: the max over states
+/// must see every state, not only the last.
+#[test]
+fn regression_every_state_counts() {
+    let near = vec![[1.0, 0.0], [0.0, 1.0]];
+    let far = vec![[20.0, 0.0], [0.0, 20.0]];
+    let case = homogeneous(2, vec![(0.0, 0.0, 4.0)], vec![far.clone(), near, far]);
+    let (g, out) = case.fast(RewardKind::Dpp);
+    assert_eq!(g, 4.0);
+    assert_eq!(out[0].d, 4.0);
+    let mut final_only = case.clone();
+    final_only.params.time_aggregation = TimeAggregation::Final;
+    assert_eq!(final_only.fast(RewardKind::G).0, 0.0);
+}
+
+/// Regression for sweeps with an off-by-one divisor or that stop at `C - 2`: with coupling 4
+/// and a lone rover, D++ needs exactly 3 partners and divides by 3.
+#[test]
+fn regression_dpp_sweep_reaches_c_minus_one_and_divides_by_n() {
+    let mut state = vec![[1.5, 0.0]];
+    state.extend((0..5).map(|k| [100.0 + k as f32, 100.0]));
+    let case = homogeneous(4, vec![(0.0, 0.0, 9.0)], vec![state]);
+    let (_, out) = case.fast(RewardKind::Dpp);
+    assert_eq!(out[0].c, 3);
+    assert!((out[0].dpp - 9.0 / 1.5 / 3.0).abs() < 1e-6);
+}
+
+/// Regression for counters kept per POI instead of per state: two rovers that reach a POI at
+/// different states never observe it together.
+#[test]
+fn regression_observers_are_counted_per_state() {
+    let case =
+        homogeneous(2, vec![(0.0, 0.0, 5.0)], vec![vec![[1.0, 0.0], [30.0, 0.0]], vec![[30.0, 0.0], [1.0, 0.0]]]);
+    assert_eq!(case.fast(RewardKind::G).0, 0.0);
+}
+
+#[test]
+fn heterogeneous_team_needs_every_type() {
+    // req [1, 1]: a type-0 and a type-1 rover at distances 1 and 3: V / mean(1, 3) = 8 / 2.
+    let state = vec![[1.0, 0.0], [0.0, 3.0], [0.0, 2.0]];
+    let case = Case {
+        pois: vec![(0.0, 0.0, 8.0)],
+        states: vec![state],
+        types: vec![0, 1, 0],
+        params: RewardParams::with_requirements(vec![1, 1]),
+    };
+    let (g, out) = case.fast(RewardKind::Dpp);
+    assert_eq!(g, 4.0);
+    // Removing rover 0 leaves rover 2 (distance 2): 8 / 2.5; removing the only type-1 rover
+    // loses the POI.
+    assert!((out[0].d - (4.0 - 8.0 / 2.5)).abs() < 1e-6);
+    assert_eq!(out[1].d, 4.0);
+    assert_eq!(out[1].c, 0);
+    let reference = case.reference();
+    for (f, r) in out.iter().zip(&reference) {
+        assert!(close(f.dpp, r.dpp, 4.0) && f.c == r.c, "{f:?} {r:?}");
+    }
+}
+
+#[test]
+fn team_too_small_for_the_requirement_scores_zero_and_team_of_one_gets_d() {
+    let case = homogeneous(3, vec![(0.0, 0.0, 5.0)], vec![vec![[1.0, 0.0]]]);
+    let (g, out) = case.fast(RewardKind::Dpp);
+    assert_eq!((g, out[0].d, out[0].dpp, out[0].c, out[0].g_calls), (0.0, 0.0, 0.0, 0, 3));
+    let single = homogeneous(1, vec![(0.0, 0.0, 5.0)], vec![vec![[2.0, 0.0]]]);
+    let (_, out) = single.fast(RewardKind::Dpp);
+    assert_eq!((out[0].d, out[0].dpp, out[0].c), (2.5, 2.5, 0));
+}
+
+#[test]
+fn g_call_counts_follow_table_3_1() {
+    let state = vec![[2.0, 0.0], [50.0, 50.0], [60.0, 50.0], [70.0, 50.0]];
+    let case = homogeneous(3, vec![(0.0, 0.0, 6.0)], vec![state]);
+    let (_, g) = case.fast(RewardKind::G);
+    let (_, d) = case.fast(RewardKind::D);
+    let (_, dpp) = case.fast(RewardKind::Dpp);
+    assert!(g.iter().all(|a| a.g_calls == 1));
+    assert!(d.iter().all(|a| a.g_calls == 2));
+    let calls: Vec<u32> = dpp.iter().map(|a| a.g_calls).collect();
+    assert_eq!(calls, vec![5, 3, 3, 3]);
+    // What was really computed: rover 0 computed G, G(z_-0) and G(z_+n) for the saturated
+    // partner counts 2 (= full, capped at C - 1) and 1; the far rovers only G.
+    let computed: Vec<u32> = dpp.iter().map(|a| a.g_computed).collect();
+    assert_eq!(computed, vec![4, 1, 1, 1]);
+}
