@@ -7,6 +7,7 @@
 pub mod config;
 pub mod outcome;
 pub mod rng;
+pub mod score;
 
 pub use config::{
     ConfigError, DistanceAggregation, Domain, DomainConfig, PoiValues, RewardParams, TimeAggregation, WorldBounds,
