@@ -21,3 +21,6 @@ pub use evaluate::{Batch, BatchError, Evaluator};
 pub use reward::{PoiView, RewardEngine};
 pub use trajectory::Trajectory;
 pub use world::World;
+
+/// The name of the evaluation kernel this build runs, recorded in every results folder.
+pub const KERNEL: &str = "scalar-f32";

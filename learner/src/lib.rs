@@ -1,6 +1,14 @@
 //! stepstone's learners, experiments and command line.
 
+pub mod ccea;
 pub mod cli;
 pub mod commands;
+pub mod eval;
+pub mod experiment;
 pub mod failure;
 pub mod output;
+pub mod plots;
+pub mod results;
+pub mod runner;
+pub mod stateless;
+pub mod stats;

@@ -7,6 +7,17 @@ fn main() {
     let cli = Cli::parse();
     let result: Result<(), Failure> = match &cli.command {
         Command::Score(args) => commands::score::run(args),
+        Command::Run(args) => commands::run::run(args),
+        Command::Presets => {
+            let lines: Vec<String> = stepstone::experiment::PRESETS
+                .iter()
+                .map(|(name, text)| {
+                    let first = text.lines().next().unwrap_or("").trim_start_matches("# ");
+                    format!("{name:8} {first}")
+                })
+                .collect();
+            stepstone::output::print_line(&lines.join("\n"))
+        }
     };
     if let Err(failure) = result {
         #[allow(clippy::print_stderr)]

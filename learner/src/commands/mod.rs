@@ -1,3 +1,4 @@
 //! One module per subcommand.
 
+pub mod run;
 pub mod score;

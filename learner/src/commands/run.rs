@@ -1,0 +1,262 @@
+//! `stepstone run`: one experiment, every trial, one results folder.
+
+use std::io::IsTerminal;
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use stepstone_shared::RewardKind;
+
+use crate::cli::RunArgs;
+use crate::eval::{Backend, InProcess};
+use crate::experiment::{Experiment, Overrides, Setting};
+use crate::failure::Failure;
+use crate::plots::{self, Line};
+use crate::results::{self, MeanCurve, Provenance};
+use crate::runner::{self, RunOutcome};
+
+pub fn run(args: &RunArgs) -> Result<(), Failure> {
+    let overrides = Overrides { trials: args.trials, generations: args.generations, seed: args.seed };
+    let experiment = Experiment::load(&args.experiment, &overrides).map_err(|e| Failure::input(e.to_string()))?;
+    if args.workers == Some(0) {
+        return Err(Failure::input("--workers: must be at least 1"));
+    }
+    let workers = args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
+    results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
+        .map_err(|e| Failure::input(format!("{}: {e}", dir.join("config.toml").display())))?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    install_interrupt_handler(Arc::clone(&stop));
+    let units = runner::units(&experiment).len();
+    let backend = InProcess { parallel_teams: units < workers };
+    let log = Log::new(units, &experiment.name);
+    log.line(&format!(
+        "{}: {} trials ({} rewards x {} settings x {} trials), {} workers, writing {}",
+        experiment.name,
+        units,
+        experiment.rewards.len(),
+        experiment.variants.len(),
+        experiment.trials,
+        workers,
+        dir.display()
+    ));
+    let outcome =
+        runner::run(&experiment, &backend, workers, &stop, &|done, planned, unit| log.progress(done, planned, unit))?;
+    log.finish();
+    let provenance = Provenance::collect(backend.name(), stepstone_evaluator::KERNEL.to_string(), workers);
+    write_results(&dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
+    log.line(&format!(
+        "{}: {} of {} trials in {:.1} s -> {}",
+        experiment.name,
+        outcome.records.len(),
+        outcome.planned,
+        outcome.wall.as_secs_f64(),
+        dir.display()
+    ));
+    if outcome.interrupted {
+        return Err(Failure::Interrupted(format!(
+            "interrupted: {} of {} trials finished and were written to {}",
+            outcome.records.len(),
+            outcome.planned,
+            dir.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Writes everything but `config.toml` (written before the run) into `dir`.
+pub fn write_results(
+    dir: &Path,
+    experiment: &Experiment,
+    outcome: &RunOutcome,
+    provenance: &Provenance,
+    draw: bool,
+    log: &dyn Fn(&str),
+) -> Result<(), Failure> {
+    let write = |name: &str, text: &str| {
+        results::write_atomic(&dir.join(name), text.as_bytes())
+            .map_err(|e| Failure::runtime(format!("{}: {e}", dir.join(name).display())))
+    };
+    write("curves.csv", &results::curves_csv(experiment, &outcome.records))?;
+    let curves = results::mean_curves(experiment, &outcome.records);
+    write("mean_curves.csv", &results::mean_curves_csv(experiment, &curves))?;
+    let summary = results::summary(experiment, outcome, &curves);
+    write("summary.json", &serde_json::to_string_pretty(&summary).map_err(|e| Failure::runtime(e.to_string()))?)?;
+    let best_path =
+        outcome.records.iter().filter_map(|r| r.path.as_ref()).max_by(|a, b| a.performance.total_cmp(&b.performance));
+    if let Some(path) = best_path {
+        write("paths.json", &serde_json::to_string(path).map_err(|e| Failure::runtime(e.to_string()))?)?;
+    }
+    let mut files = Vec::new();
+    if draw && !curves.is_empty() {
+        match draw_plots(dir, experiment, &curves, best_path) {
+            Ok(f) => files = f,
+            Err(e) => log(&format!("warning: plots skipped: {e}")),
+        }
+    }
+    write("README.md", &results::readme(experiment, outcome, provenance, &summary, &files))?;
+    Ok(())
+}
+
+fn draw_plots(
+    dir: &Path,
+    experiment: &Experiment,
+    curves: &[MeanCurve],
+    best_path: Option<&crate::runner::PathRecord>,
+) -> Result<Vec<String>, String> {
+    let mut files = Vec::new();
+    let step = experiment.variants[0].setting.step_name();
+    let y_label = match experiment.variants[0].setting {
+        Setting::Rover { .. } => "G of the champion team",
+        Setting::Stateless(_) => "G / best achievable G",
+    };
+    for (v, variant) in experiment.variants.iter().enumerate() {
+        let lines: Vec<Line> = curves
+            .iter()
+            .filter(|c| c.variant == v)
+            .map(|c| Line {
+                label: c.reward.name().to_string(),
+                color: plots::reward_color(c.reward.name()),
+                x: c.calls_to_g.clone(),
+                mean: c.performance.iter().map(|e| e.mean).collect(),
+                low: c.performance.iter().map(|e| e.ci95[0]).collect(),
+                high: c.performance.iter().map(|e| e.ci95[1]).collect(),
+            })
+            .collect();
+        let (stem, title) = match variant.value {
+            Some(c) => (format!("learning_curves_coupling_{c}"), format!("{}: coupling {c}", experiment.name)),
+            None => ("learning_curves".to_string(), experiment.name.clone()),
+        };
+        files.extend(plots::line_chart(dir, &stem, &title, "calls to G", y_label, &lines, false)?);
+    }
+    if experiment.swept.is_some() && experiment.variants.len() > 1 {
+        let lines: Vec<Line> = experiment
+            .rewards
+            .iter()
+            .map(|&reward| {
+                let finals: Vec<(f64, crate::stats::Estimate)> = curves
+                    .iter()
+                    .filter(|c| c.reward == reward)
+                    .filter_map(|c| Some((c.value? as f64, *c.performance.last()?)))
+                    .collect();
+                Line {
+                    label: reward.name().to_string(),
+                    color: plots::reward_color(reward.name()),
+                    x: finals.iter().map(|f| f.0).collect(),
+                    mean: finals.iter().map(|f| f.1.mean).collect(),
+                    low: finals.iter().map(|f| f.1.ci95[0]).collect(),
+                    high: finals.iter().map(|f| f.1.ci95[1]).collect(),
+                }
+            })
+            .collect();
+        let title = format!("{}: final performance", experiment.name);
+        files.extend(plots::line_chart(dir, "final_vs_coupling", &title, "coupling C", y_label, &lines, true)?);
+    }
+    let dpp: Vec<&MeanCurve> = curves.iter().filter(|c| c.reward == RewardKind::Dpp).collect();
+    if !dpp.is_empty() {
+        let lines: Vec<Line> = dpp
+            .iter()
+            .enumerate()
+            .map(|(k, c)| {
+                let mc = c.mean_c.as_ref().expect("D++ curves carry mean_c");
+                Line {
+                    label: c.value.map_or("D++".to_string(), |v| format!("coupling {v}")),
+                    color: plots::series_color(k),
+                    x: c.steps.iter().map(|&s| s as f64).collect(),
+                    mean: mc.iter().map(|e| e.mean + 3.0).collect(),
+                    low: mc.iter().map(|e| e.ci95[0] + 3.0).collect(),
+                    high: mc.iter().map(|e| e.ci95[1] + 3.0).collect(),
+                }
+            })
+            .collect();
+        let title = format!("{}: calls to G per agent evaluation (D++)", experiment.name);
+        files.extend(plots::line_chart(
+            dir,
+            "calls_per_evaluation",
+            &title,
+            step,
+            "average calls to G (c_i + 3)",
+            &lines,
+            false,
+        )?);
+    }
+    if let (Some(path), Setting::Rover { domain, .. }) = (best_path, &experiment.variants[0].setting) {
+        let title = format!("{}: champion paths (G = {:.2})", experiment.name, path.performance);
+        files.extend(plots::paths_chart(
+            dir,
+            "paths",
+            &title,
+            path,
+            domain.reward.observation_radius as f64,
+            domain.width as f64,
+            domain.height as f64,
+        )?);
+    }
+    Ok(files)
+}
+
+fn install_interrupt_handler(stop: Arc<AtomicBool>) {
+    // A second Ctrl-C ends the process at once.
+    let _ = ctrlc::set_handler(move || {
+        if stop.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+    });
+}
+
+/// Progress: a bar when stderr is a terminal, plain lines otherwise.
+struct Log {
+    bar: Option<indicatif::ProgressBar>,
+    start: Instant,
+    name: String,
+}
+
+impl Log {
+    fn new(total: usize, name: &str) -> Log {
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let bar = indicatif::ProgressBar::new(total as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{prefix} [{elapsed_precise}] {bar:40} {pos}/{len} trials, ETA {eta}",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            bar.set_prefix(name.to_string());
+            bar
+        });
+        Log { bar, start: Instant::now(), name: name.to_string() }
+    }
+
+    #[allow(clippy::print_stderr)]
+    fn line(&self, message: &str) {
+        match &self.bar {
+            Some(bar) => bar.println(message),
+            None => eprintln!("{message}"),
+        }
+    }
+
+    fn progress(&self, done: usize, planned: usize, unit: &runner::Unit) {
+        match &self.bar {
+            Some(bar) => bar.set_position(done as u64),
+            None => {
+                let elapsed = self.start.elapsed().as_secs_f64();
+                let eta = elapsed / done as f64 * (planned - done) as f64;
+                self.line(&format!(
+                    "{}: trial {done}/{planned} done ({} trial {}, setting {}), {elapsed:.1} s elapsed, ETA {eta:.0} s",
+                    self.name,
+                    unit.reward.name(),
+                    unit.trial,
+                    unit.variant
+                ));
+            }
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
+}

@@ -1,0 +1,97 @@
+//! The learner's one door to evaluation: open a world, submit batches of teams, get per-agent
+//! outcomes back. In-process evaluation lives here; other backends (evaluator processes)
+//! implement the same traits, and results never depend on which one runs, because evaluation
+//! is a pure function of (world, weights, failures, reward kind).
+
+use rayon::prelude::*;
+use stepstone_evaluator::{Batch, Evaluator};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+/// Opens evaluation sessions, one per world.
+pub trait Backend: Send + Sync {
+    /// A session evaluating teams of `domain` in the world of trial seed `world_seed`.
+    fn open(&self, domain: &Domain, world_seed: u64) -> anyhow::Result<Box<dyn Session>>;
+
+    /// A short name for reports (`in-process`, ...).
+    fn name(&self) -> String;
+}
+
+/// Evaluates batches of teams in one world.
+pub trait Session: Send {
+    /// Evaluates `weights` (`teams x n_rovers x n_weights`) into `out` (`teams x n_rovers`).
+    fn evaluate(
+        &mut self,
+        weights: &[f32],
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()>;
+
+    /// The world this session evaluates in.
+    fn world(&self) -> &stepstone_evaluator::World;
+
+    /// The recorded trajectory of one team (`n_rovers x n_weights`), for path plots.
+    fn rollout(&mut self, team: &[f32], failed: &[bool]) -> anyhow::Result<stepstone_evaluator::Trajectory>;
+}
+
+/// Evaluation inside the learner's process.
+#[derive(Clone, Copy, Debug)]
+pub struct InProcess {
+    /// Split each batch over the rayon pool (useful when fewer trials than threads run).
+    pub parallel_teams: bool,
+}
+
+impl Backend for InProcess {
+    fn open(&self, domain: &Domain, world_seed: u64) -> anyhow::Result<Box<dyn Session>> {
+        Ok(Box::new(InProcessSession {
+            evaluator: Evaluator::for_seed(domain, world_seed),
+            parallel: self.parallel_teams,
+        }))
+    }
+
+    fn name(&self) -> String {
+        "in-process".to_string()
+    }
+}
+
+struct InProcessSession {
+    evaluator: Evaluator,
+    parallel: bool,
+}
+
+impl Session for InProcessSession {
+    fn evaluate(
+        &mut self,
+        weights: &[f32],
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        let batch = Batch { weights, failed, kind };
+        let teams = self.evaluator.check(&batch, out.len())?;
+        if !self.parallel || teams < 4 {
+            self.evaluator.evaluate(&batch, out)?;
+            return Ok(());
+        }
+        let n = self.evaluator.domain().n_rovers();
+        let team_len = self.evaluator.team_len();
+        let template = &self.evaluator;
+        weights.par_chunks_exact(team_len).zip(out.par_chunks_exact_mut(n)).for_each_init(
+            || template.clone(),
+            |evaluator, (team, agents)| {
+                evaluator.evaluate_team(team, failed, kind, agents);
+            },
+        );
+        Ok(())
+    }
+
+    fn world(&self) -> &stepstone_evaluator::World {
+        self.evaluator.world()
+    }
+
+    fn rollout(&mut self, team: &[f32], failed: &[bool]) -> anyhow::Result<stepstone_evaluator::Trajectory> {
+        let mut out = vec![AgentOutcome::default(); self.evaluator.domain().n_rovers()];
+        self.evaluator.evaluate(&Batch { weights: team, failed, kind: RewardKind::G }, &mut out)?;
+        Ok(self.evaluator.trajectory().clone())
+    }
+}

@@ -1,0 +1,361 @@
+//! The self-describing results folder of a run (format in `results/README.md`).
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use stepstone_shared::RewardKind;
+
+use crate::experiment::Experiment;
+use crate::runner::{RunOutcome, TrialRecord};
+use crate::stats::{Estimate, estimate};
+
+/// Picks and creates the output folder before any work starts: `out` as given, or
+/// `results/<date>-<name>` (with `-2`, `-3`, ... when taken). Fails if it cannot be written.
+pub fn prepare_dir(out: Option<&Path>, experiment: &Experiment) -> Result<PathBuf, String> {
+    let dir = match out {
+        Some(dir) => dir.to_path_buf(),
+        None => {
+            let base = format!("results/{}-{}", utc_date(), experiment.name);
+            let mut dir = PathBuf::from(&base);
+            let mut k = 2;
+            while dir.exists() {
+                dir = PathBuf::from(format!("{base}-{k}"));
+                k += 1;
+            }
+            dir
+        }
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: cannot create the output folder: {e}", dir.display()))?;
+    let probe = dir.join(".stepstone-write-test");
+    std::fs::write(&probe, b"").map_err(|e| format!("{}: output folder is not writable: {e}", dir.display()))?;
+    let _ = std::fs::remove_file(probe);
+    Ok(dir)
+}
+
+/// Today's date, UTC, `YYYY-MM-DD`.
+pub fn utc_date() -> String {
+    let days =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs() / 86_400) as i64;
+    // Civil from days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + (month <= 2) as i64;
+    format!("{year:04}-{month:02}-{day:02}")
+}
+
+/// Writes a file atomically (write then rename), so a crash never leaves half a file.
+pub fn write_atomic(path: &Path, contents: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
+    std::fs::write(&tmp, contents)?;
+    std::fs::rename(&tmp, path)
+}
+
+/// The resolved experiment as TOML.
+pub fn config_toml(experiment: &Experiment) -> String {
+    let mut file = experiment.file.clone();
+    file.record_every = Some(experiment.record_every);
+    let body = toml::to_string(&file).unwrap_or_else(|e| format!("# cannot encode: {e}\n"));
+    format!("# The fully resolved experiment of this run: `stepstone run config.toml` repeats it.\n{body}")
+}
+
+/// `curves.csv`: one row per recorded point of every finished trial.
+pub fn curves_csv(experiment: &Experiment, records: &[TrialRecord]) -> String {
+    let step = experiment.variants[0].setting.step_name();
+    let has_c = experiment.rewards.contains(&RewardKind::Dpp);
+    let mut out = format!("reward,trial,{step},calls_to_g,performance");
+    if has_c {
+        out.push_str(",mean_c");
+    }
+    if let Some(name) = &experiment.swept {
+        let _ = write!(out, ",{name}");
+    }
+    out.push('\n');
+    for r in records {
+        for p in &r.points {
+            let _ =
+                write!(out, "{},{},{},{},{}", r.unit.reward.name(), r.unit.trial, p.step, p.calls_to_g, p.performance);
+            if has_c {
+                out.push(',');
+                if let Some(c) = p.mean_c {
+                    let _ = write!(out, "{c}");
+                }
+            }
+            if experiment.swept.is_some() {
+                let _ = write!(out, ",{}", experiment.variants[r.unit.variant].value.unwrap_or(0));
+            }
+            out.push('\n');
+        }
+    }
+    out
+}
+
+/// The mean curve of one (variant, reward) over its finished trials.
+#[derive(Clone, Debug, Serialize)]
+pub struct MeanCurve {
+    pub variant: usize,
+    pub value: Option<u32>,
+    pub reward: RewardKind,
+    pub trials: usize,
+    pub steps: Vec<u32>,
+    pub calls_to_g: Vec<f64>,
+    pub performance: Vec<Estimate>,
+    /// Mean `c_i` per point, D++ only.
+    pub mean_c: Option<Vec<Estimate>>,
+    /// Mean of the real G evaluations per trial (rover domain).
+    pub g_computed: Option<f64>,
+}
+
+/// Mean curves of every (variant, reward) with at least one finished trial.
+pub fn mean_curves(experiment: &Experiment, records: &[TrialRecord]) -> Vec<MeanCurve> {
+    let mut curves = Vec::new();
+    for (v, variant) in experiment.variants.iter().enumerate() {
+        for &reward in &experiment.rewards {
+            let trials: Vec<&TrialRecord> =
+                records.iter().filter(|r| r.unit.variant == v && r.unit.reward == reward).collect();
+            let Some(first) = trials.first() else { continue };
+            let n_points = trials.iter().map(|t| t.points.len()).min().unwrap_or(0);
+            let column = |k: usize, f: &dyn Fn(&crate::runner::Point) -> f64| -> Vec<f64> {
+                trials.iter().map(|t| f(&t.points[k])).collect()
+            };
+            let steps = first.points[..n_points].iter().map(|p| p.step).collect();
+            let calls_to_g = (0..n_points).map(|k| estimate(&column(k, &|p| p.calls_to_g as f64)).mean).collect();
+            let performance = (0..n_points).map(|k| estimate(&column(k, &|p| p.performance))).collect();
+            let mean_c = (reward == RewardKind::Dpp)
+                .then(|| (0..n_points).map(|k| estimate(&column(k, &|p| p.mean_c.unwrap_or(0.0)))).collect());
+            let g_computed = first
+                .g_computed
+                .map(|_| trials.iter().map(|t| t.g_computed.unwrap_or(0) as f64).sum::<f64>() / trials.len() as f64);
+            curves.push(MeanCurve {
+                variant: v,
+                value: variant.value,
+                reward,
+                trials: trials.len(),
+                steps,
+                calls_to_g,
+                performance,
+                mean_c,
+                g_computed,
+            });
+        }
+    }
+    curves
+}
+
+/// One line of `summary.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct SummaryEntry {
+    pub reward: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub coupling: Option<u32>,
+    pub trials: usize,
+    /// Performance at the last generation or episode: mean, sd, 95% interval.
+    pub final_performance: Estimate,
+    /// Mean logical calls to G over the whole run.
+    pub final_calls_to_g: f64,
+    /// Mean G evaluations really computed over the whole run (rover domain).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub g_computed: Option<f64>,
+    /// Mean calls to G at the first point where the mean curve reaches 90% of D++'s final
+    /// mean; `null` if it never does (or D++ was not run).
+    pub calls_to_g_to_90pct_of_dpp: Option<f64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub experiment: String,
+    pub trials_planned: usize,
+    pub trials_finished: usize,
+    pub interrupted: bool,
+    pub results: Vec<SummaryEntry>,
+}
+
+pub fn summary(experiment: &Experiment, outcome: &RunOutcome, curves: &[MeanCurve]) -> Summary {
+    let mut results = Vec::new();
+    for curve in curves {
+        let dpp_final = curves
+            .iter()
+            .find(|c| c.variant == curve.variant && c.reward == RewardKind::Dpp)
+            .and_then(|c| c.performance.last())
+            .map(|e| e.mean);
+        let reach = dpp_final.and_then(|target| {
+            curve.performance.iter().position(|e| e.mean >= 0.9 * target).map(|k| curve.calls_to_g[k])
+        });
+        results.push(SummaryEntry {
+            reward: curve.reward.name(),
+            coupling: curve.value,
+            trials: curve.trials,
+            final_performance: curve.performance.last().copied().unwrap_or(estimate(&[])),
+            final_calls_to_g: curve.calls_to_g.last().copied().unwrap_or(0.0),
+            g_computed: curve.g_computed,
+            calls_to_g_to_90pct_of_dpp: reach,
+        });
+    }
+    Summary {
+        experiment: experiment.name.clone(),
+        trials_planned: outcome.planned,
+        trials_finished: outcome.records.len(),
+        interrupted: outcome.interrupted,
+        results,
+    }
+}
+
+/// Facts about the run for its README.
+#[derive(Clone, Debug)]
+pub struct Provenance {
+    pub command: String,
+    pub git_revision: String,
+    pub cpu: String,
+    pub versions: String,
+    pub backend: String,
+    pub kernel: String,
+    pub workers: usize,
+}
+
+impl Provenance {
+    pub fn collect(backend: String, kernel: String, workers: usize) -> Provenance {
+        let command = std::env::args().map(|a| shell_quote(&a)).collect::<Vec<_>>().join(" ");
+        let git = |args: &[&str]| {
+            std::process::Command::new("git")
+                .args(args)
+                .output()
+                .ok()
+                .filter(|o| o.status.success())
+                .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        };
+        let git_revision = match git(&["rev-parse", "HEAD"]) {
+            Some(rev) => {
+                let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+                if dirty { format!("{rev} (with uncommitted changes)") } else { rev }
+            }
+            None => format!("unknown (not a git checkout); stepstone {}", env!("CARGO_PKG_VERSION")),
+        };
+        let cpu = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|s| {
+                s.lines()
+                    .find(|l| l.starts_with("model name"))
+                    .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+            })
+            .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Provenance {
+            command,
+            git_revision,
+            cpu: format!("{cpu} ({cpus} CPUs available)"),
+            versions: env!("STEPSTONE_VERSIONS").to_string(),
+            backend,
+            kernel,
+            workers,
+        }
+    }
+}
+
+fn shell_quote(arg: &str) -> String {
+    if arg.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,".contains(c)) {
+        arg.to_string()
+    } else {
+        format!("'{}'", arg.replace('\'', "'\\''"))
+    }
+}
+
+/// `README.md` of the results folder.
+pub fn readme(
+    experiment: &Experiment,
+    outcome: &RunOutcome,
+    provenance: &Provenance,
+    summary: &Summary,
+    plots: &[String],
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# {}\n\n{}\n", experiment.name, experiment.description);
+    let _ = writeln!(s, "| | |\n|---|---|");
+    let _ = writeln!(s, "| command | `{}` |", provenance.command);
+    let _ = writeln!(s, "| git revision | {} |", provenance.git_revision);
+    let _ = writeln!(s, "| CPU | {} |", provenance.cpu);
+    let _ = writeln!(s, "| versions | {} |", provenance.versions);
+    let _ = writeln!(
+        s,
+        "| evaluation | {}, kernel `{}`, {} worker threads |",
+        provenance.backend, provenance.kernel, provenance.workers
+    );
+    let _ = writeln!(s, "| wall time | {:.1} s |", outcome.wall.as_secs_f64());
+    let status = if outcome.interrupted { "interrupted: only finished trials are kept" } else { "complete" };
+    let _ = writeln!(s, "| trials | {} of {} finished ({status}) |", outcome.records.len(), outcome.planned);
+    let _ = writeln!(s, "| seed | {} |\n", experiment.seed);
+    let _ = writeln!(s, "## Final performance (mean and 95% interval over trials)\n");
+    let swept = experiment.swept.as_deref();
+    let _ = writeln!(
+        s,
+        "| reward |{} trials | final performance | 95% interval | calls to G | calls to G to 90% of D++ final |",
+        swept.map_or(String::new(), |n| format!(" {n} |"))
+    );
+    let _ = writeln!(s, "|---|{}---|---|---|---|---|", swept.map_or("", |_| "---|"));
+    for e in &summary.results {
+        let reach = e.calls_to_g_to_90pct_of_dpp.map_or("never".to_string(), |c| format!("{c:.0}"));
+        let _ = writeln!(
+            s,
+            "| {} |{} {} | {:.4} | [{:.4}, {:.4}] | {:.0} | {} |",
+            e.reward,
+            e.coupling.map_or(String::new(), |c| format!(" {c} |")),
+            e.trials,
+            e.final_performance.mean,
+            e.final_performance.ci95[0],
+            e.final_performance.ci95[1],
+            e.final_calls_to_g,
+            reach
+        );
+    }
+    let _ = writeln!(s, "\n## Files\n");
+    let _ = writeln!(s, "- `config.toml`: the fully resolved experiment.");
+    let _ =
+        writeln!(s, "- `curves.csv`: every recorded point of every trial (regenerated, not committed, for big runs).");
+    let _ = writeln!(s, "- `mean_curves.csv`: the mean curves with 95% intervals.");
+    let _ = writeln!(s, "- `summary.json`: the table above, as data.");
+    if experiment.paths {
+        let _ = writeln!(s, "- `paths.json`: the champion team's paths in the trial with the best final performance.");
+    }
+    for p in plots {
+        let _ = writeln!(s, "- `{p}`");
+    }
+    s
+}
+
+/// `mean_curves.csv`: the aggregated, down-sampled curves (small enough to commit).
+pub fn mean_curves_csv(experiment: &Experiment, curves: &[MeanCurve]) -> String {
+    let step = experiment.variants[0].setting.step_name();
+    let mut out = format!("reward,{step},calls_to_g,performance_mean,performance_ci_low,performance_ci_high,mean_c");
+    if let Some(name) = &experiment.swept {
+        let _ = write!(out, ",{name}");
+    }
+    out.push('\n');
+    for c in curves {
+        for k in 0..c.steps.len() {
+            let p = c.performance[k];
+            let _ = write!(
+                out,
+                "{},{},{:.1},{},{},{},",
+                c.reward.name(),
+                c.steps[k],
+                c.calls_to_g[k],
+                p.mean,
+                p.ci95[0],
+                p.ci95[1]
+            );
+            if let Some(mc) = &c.mean_c {
+                let _ = write!(out, "{}", mc[k].mean);
+            }
+            if experiment.swept.is_some() {
+                let _ = write!(out, ",{}", c.value.unwrap_or(0));
+            }
+            out.push('\n');
+        }
+    }
+    out
+}

@@ -1,0 +1,224 @@
+//! Runs every trial of an experiment, in parallel over trials, and collects their records.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use rayon::prelude::*;
+use stepstone_shared::RewardKind;
+use stepstone_shared::rng::trial_seed;
+
+use crate::ccea::Trial;
+use crate::eval::Backend;
+use crate::experiment::{Experiment, Setting};
+use crate::stateless::StatelessTrial;
+
+/// One trial of one reward in one variant.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Unit {
+    pub variant: usize,
+    pub reward: RewardKind,
+    pub trial: u32,
+}
+
+/// One recorded point of a learning curve.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Point {
+    /// Generation or episode.
+    pub step: u32,
+    pub calls_to_g: u64,
+    pub performance: f64,
+    /// Mean `c_i` over the generations since the previous point (D++ only).
+    pub mean_c: Option<f64>,
+}
+
+/// The champion team's paths at the end of a trial.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct PathRecord {
+    pub pois: Vec<[f32; 3]>,
+    pub rover_types: Vec<u8>,
+    pub failed: Vec<bool>,
+    /// `states[t][j] = [x, y]`.
+    pub states: Vec<Vec<[f32; 2]>>,
+    pub performance: f64,
+}
+
+/// What one finished trial produced.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrialRecord {
+    pub unit: Unit,
+    pub points: Vec<Point>,
+    /// G evaluations the implementation really computed (rover domain), in all.
+    pub g_computed: Option<u64>,
+    pub path: Option<PathRecord>,
+}
+
+/// The outcome of a run.
+#[derive(Debug)]
+pub struct RunOutcome {
+    /// Finished trials, ordered by (variant, reward, trial).
+    pub records: Vec<TrialRecord>,
+    pub planned: usize,
+    pub interrupted: bool,
+    pub wall: Duration,
+}
+
+/// Receives progress: called after each finished trial with (done, planned).
+pub type ProgressFn<'a> = dyn Fn(usize, usize, &Unit) + Sync + 'a;
+
+/// Every unit of `experiment`, in report order.
+pub fn units(experiment: &Experiment) -> Vec<Unit> {
+    let mut units = Vec::new();
+    for variant in 0..experiment.variants.len() {
+        for &reward in &experiment.rewards {
+            for trial in 0..experiment.trials {
+                units.push(Unit { variant, reward, trial });
+            }
+        }
+    }
+    units
+}
+
+/// Whether step `s` of `length` is recorded.
+pub fn recorded(s: u32, length: u32, every: u32) -> bool {
+    s % every == 0 || s + 1 == length
+}
+
+/// Runs one trial; `None` when `stop` was raised before it finished.
+pub fn run_unit(
+    experiment: &Experiment,
+    unit: Unit,
+    backend: &dyn Backend,
+    stop: &AtomicBool,
+) -> anyhow::Result<Option<TrialRecord>> {
+    let variant = &experiment.variants[unit.variant];
+    let seed = trial_seed(experiment.seed, unit.trial as u64);
+    let length = variant.setting.length();
+    let every = experiment.record_every;
+    let mut points = Vec::new();
+    let (mut c_sum, mut c_count) = (0.0, 0u32);
+    let mut take_c = |mean_c: Option<f64>, record: bool| -> Option<f64> {
+        let c = mean_c?;
+        c_sum += c;
+        c_count += 1;
+        if !record {
+            return None;
+        }
+        let mean = c_sum / c_count as f64;
+        (c_sum, c_count) = (0.0, 0);
+        Some(mean)
+    };
+    match &variant.setting {
+        Setting::Rover { learner, domain, failures } => {
+            let session = backend.open(domain, seed)?;
+            let mut trial = Trial::new(domain, seed, unit.reward, learner, failures.as_ref(), session);
+            let mut g_computed = 0;
+            for s in 0..length {
+                if stop.load(Ordering::Relaxed) {
+                    return Ok(None);
+                }
+                let stats = trial.step()?;
+                g_computed = stats.g_computed;
+                let record = recorded(s, length, every);
+                let mean_c = take_c(stats.mean_c, record);
+                if record {
+                    points.push(Point {
+                        step: s,
+                        calls_to_g: stats.calls_to_g,
+                        performance: stats.performance,
+                        mean_c,
+                    });
+                }
+            }
+            let path = if experiment.paths {
+                let champion = trial.champion().to_vec();
+                let failed = trial.failed().to_vec();
+                let world = trial.session().world().clone();
+                let performance = points.last().map_or(0.0, |p| p.performance);
+                let mut session = backend.open(domain, seed)?;
+                let traj = session.rollout(&champion, &failed)?;
+                Some(PathRecord {
+                    pois: (0..world.n_pois()).map(|p| [world.poi_x[p], world.poi_y[p], world.poi_value[p]]).collect(),
+                    rover_types: world.rover_types.clone(),
+                    failed,
+                    states: traj.to_states(),
+                    performance,
+                })
+            } else {
+                None
+            };
+            Ok(Some(TrialRecord { unit, points, g_computed: Some(g_computed), path }))
+        }
+        Setting::Stateless(params) => {
+            let mut trial = StatelessTrial::new(params, unit.reward, seed);
+            for s in 0..length {
+                if s % 256 == 0 && stop.load(Ordering::Relaxed) {
+                    return Ok(None);
+                }
+                let stats = trial.step();
+                let record = recorded(s, length, every);
+                let mean_c = take_c(stats.mean_c, record);
+                if record {
+                    points.push(Point {
+                        step: s,
+                        calls_to_g: stats.calls_to_g,
+                        performance: stats.performance,
+                        mean_c,
+                    });
+                }
+            }
+            Ok(Some(TrialRecord { unit, points, g_computed: None, path: None }))
+        }
+    }
+}
+
+/// Runs every trial of `experiment` on a pool of `workers` threads. Results do not depend on
+/// `workers` or on the order trials finish in.
+pub fn run(
+    experiment: &Experiment,
+    backend: &dyn Backend,
+    workers: usize,
+    stop: &AtomicBool,
+    progress: &ProgressFn<'_>,
+) -> anyhow::Result<RunOutcome> {
+    let start = Instant::now();
+    let units = units(experiment);
+    let planned = units.len();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(workers.max(1)).build()?;
+    let done = Mutex::new(0usize);
+    let results: Vec<anyhow::Result<Option<TrialRecord>>> = pool.install(|| {
+        units
+            .par_iter()
+            .map(|&unit| {
+                let result = run_unit(experiment, unit, backend, stop);
+                if let Ok(Some(_)) = &result {
+                    let mut d = done.lock().unwrap_or_else(|e| e.into_inner());
+                    *d += 1;
+                    progress(*d, planned, &unit);
+                }
+                if result.is_err() {
+                    // One failed trial stops the others early; its error is reported.
+                    stop.store(true, Ordering::Relaxed);
+                }
+                result
+            })
+            .collect()
+    });
+    let mut records = Vec::new();
+    let mut first_error = None;
+    for r in results {
+        match r {
+            Ok(Some(record)) => records.push(record),
+            Ok(None) => {}
+            Err(e) => {
+                first_error.get_or_insert(e);
+            }
+        }
+    }
+    if let Some(e) = first_error {
+        return Err(e);
+    }
+    records.sort_by_key(|r| r.unit);
+    let interrupted = records.len() < planned;
+    Ok(RunOutcome { records, planned, interrupted, wall: start.elapsed() })
+}

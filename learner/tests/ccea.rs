@@ -1,0 +1,205 @@
+//! Mechanics of the coevolutionary learner (SPEC section 5), observed through a recording
+//! evaluation session.
+
+use std::sync::{Arc, Mutex};
+
+use rand::SeedableRng;
+use stepstone::ccea::{CceaParams, FailurePlan, Population, Trial, failing_rovers};
+use stepstone::eval::Session;
+use stepstone_evaluator::{Trajectory, World};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+/// What the session saw: per call, the weights, the failure mask and the kind.
+type Calls = Arc<Mutex<Vec<(Vec<f32>, Vec<bool>, RewardKind)>>>;
+
+/// A session whose reward for an agent is the first weight of its policy.
+struct Recording {
+    calls: Calls,
+    n_weights: usize,
+    world: World,
+}
+
+impl Session for Recording {
+    fn evaluate(
+        &mut self,
+        weights: &[f32],
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        self.calls.lock().unwrap().push((weights.to_vec(), failed.to_vec(), kind));
+        for (agent, policy) in out.iter_mut().zip(weights.chunks_exact(self.n_weights)) {
+            *agent = AgentOutcome {
+                g: policy[0],
+                d: policy[0],
+                dpp: policy[0],
+                c: 1,
+                g_calls: kind.logical_g_calls(1),
+                g_computed: 1,
+            };
+        }
+        Ok(())
+    }
+
+    fn world(&self) -> &World {
+        &self.world
+    }
+
+    fn rollout(&mut self, _: &[f32], _: &[bool]) -> anyhow::Result<Trajectory> {
+        unreachable!("not used here")
+    }
+}
+
+fn domain() -> Domain {
+    Domain::from_toml("coupling = 3\nrovers = [4]\nhidden = 2").unwrap()
+}
+
+fn trial<'a>(params: &'a CceaParams, failures: Option<&'a FailurePlan>, calls: &Calls) -> Trial<'a> {
+    let d = domain();
+    let session = Recording { calls: Arc::clone(calls), n_weights: d.n_weights(), world: World::generate(&d, 1) };
+    Trial::new(&d, 7, RewardKind::Dpp, params, failures, Box::new(session))
+}
+
+fn bits(p: &[f32]) -> Vec<u32> {
+    p.iter().map(|w| w.to_bits()).collect()
+}
+
+#[test]
+fn every_policy_is_evaluated_exactly_once_per_generation() {
+    // Every offspring weight mutated, so all policies differ and can be told apart by value.
+    let params = CceaParams { pool_size: 5, mutation_rate: 1.0, ..CceaParams::default() };
+    let calls: Calls = Arc::default();
+    let mut t = trial(&params, None, &calls);
+    let (n, nw, k) = (4, domain().n_weights(), 5);
+    for _ in 0..3 {
+        t.step().unwrap();
+        let (batch, _, kind) = {
+            let calls = calls.lock().unwrap();
+            calls[calls.len() - 2].clone()
+        };
+        assert_eq!(kind, RewardKind::Dpp);
+        assert_eq!(batch.len(), 2 * k * n * nw, "2k teams of n rovers");
+        // Survivors (rows 0..k) plus their offspring are what was evaluated, pool by pool.
+        for j in 0..n {
+            let evaluated: Vec<Vec<u32>> =
+                (0..2 * k).map(|m| bits(&batch[(m * n + j) * nw..(m * n + j + 1) * nw])).collect();
+            let unique: std::collections::BTreeSet<_> = evaluated.iter().cloned().collect();
+            assert_eq!(unique.len(), 2 * k, "pool {j}: a policy was evaluated twice");
+            let survivors: Vec<Vec<u32>> = (0..k).map(|m| bits(t.population.policy(m, j))).collect();
+            for s in &survivors {
+                assert!(evaluated.contains(s), "a survivor was not among the evaluated");
+            }
+        }
+    }
+    // Each generation: one batch of teams, one champion team evaluated with G.
+    let calls = calls.lock().unwrap();
+    assert_eq!(calls.len(), 6);
+    assert_eq!(calls[1].2, RewardKind::G);
+    assert_eq!(calls[1].0.len(), n * nw);
+}
+
+#[test]
+fn greedy_selection_keeps_the_fittest_and_epsilon_explores() {
+    let (n, nw, k) = (3, 5, 10);
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
+    let mut pop = Population::random(3, n, nw, k);
+    // Fitness of row m is m: the greedy survivors are rows 19..10.
+    for m in 0..2 * k {
+        for j in 0..n {
+            pop.fitness[m * n + j] = m as f32;
+            pop.weights[(m * n + j) * nw] = m as f32;
+        }
+    }
+    let (mut scratch, mut order) = (Vec::new(), Vec::new());
+    pop.clone().select(&mut rng, 0.0, &mut scratch, &mut order);
+    let mut greedy = pop.clone();
+    greedy.select(&mut rng, 0.0, &mut scratch, &mut order);
+    for j in 0..n {
+        let kept: Vec<f32> = (0..k).map(|m| greedy.policy(m, j)[0]).collect();
+        assert_eq!(kept, (10..20).rev().map(|m| m as f32).collect::<Vec<_>>(), "pool {j}");
+    }
+    // With epsilon = 0.1, about 10% of the picks are random; count how often a pick is not the
+    // fittest remaining over many selections.
+    let (mut random_picks, mut picks) = (0, 0);
+    for _ in 0..400 {
+        let mut p = pop.clone();
+        p.select(&mut rng, 0.1, &mut scratch, &mut order);
+        for j in 0..n {
+            let mut remaining: Vec<f32> = (0..20).map(|m| m as f32).collect();
+            for m in 0..k {
+                let v = p.policy(m, j)[0];
+                let best = remaining.iter().copied().fold(f32::MIN, f32::max);
+                // A random pick can still hit the fittest (1 in |remaining|).
+                if v != best {
+                    random_picks += 1;
+                }
+                remaining.retain(|&r| r != v);
+                picks += 1;
+            }
+        }
+    }
+    let rate = random_picks as f64 / picks as f64;
+    // Expected: 0.1 x (1 - 1/|remaining|), about 0.093 averaged over the picks.
+    assert!((0.075..0.11).contains(&rate), "non-greedy pick rate {rate}");
+}
+
+#[test]
+fn mutation_perturbs_about_one_weight_in_ten() {
+    let (n, nw, k) = (12, 101, 15);
+    let mut pop = Population::random(5, n, nw, k);
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(2);
+    pop.mutate(&mut rng, 0.1, 1.0);
+    let (mut changed, mut total) = (0, 0);
+    for m in 0..k {
+        for j in 0..n {
+            for (a, b) in pop.policy(m, j).iter().zip(pop.policy(k + m, j)) {
+                total += 1;
+                if a != b {
+                    changed += 1;
+                }
+            }
+        }
+    }
+    let rate = changed as f64 / total as f64;
+    // 18180 weights: the standard deviation of the rate is about 0.0022.
+    assert!((0.093..0.107).contains(&rate), "mutation rate {rate}");
+    // Parents are untouched by mutation.
+    let fresh = Population::random(5, n, nw, k);
+    for m in 0..k {
+        assert_eq!(pop.policy(m, 0), fresh.policy(m, 0));
+    }
+}
+
+#[test]
+fn failures_start_at_their_generation_and_stay() {
+    let params = CceaParams { pool_size: 2, ..CceaParams::default() };
+    let plan = FailurePlan { generation: 3, fraction: 0.5 };
+    let calls: Calls = Arc::default();
+    let mut t = trial(&params, Some(&plan), &calls);
+    for _ in 0..6 {
+        t.step().unwrap();
+    }
+    let expected = failing_rovers(7, 4, 0.5);
+    assert_eq!(expected.iter().filter(|&&f| f).count(), 2);
+    for (call, (_, failed, _)) in calls.lock().unwrap().iter().enumerate() {
+        let generation = call / 2;
+        if generation < 3 {
+            assert!(failed.iter().all(|&f| !f), "generation {generation}");
+        } else {
+            assert_eq!(failed, &expected, "generation {generation}");
+        }
+    }
+}
+
+#[test]
+fn calls_to_g_accumulate_and_mean_c_is_reported() {
+    let params = CceaParams { pool_size: 3, ..CceaParams::default() };
+    let calls: Calls = Arc::default();
+    let mut t = trial(&params, None, &calls);
+    let a = t.step().unwrap();
+    let b = t.step().unwrap();
+    // 6 teams of 4 agents, each with c = 1: 4 logical calls per agent.
+    assert_eq!(a.calls_to_g, 6 * 4 * 4);
+    assert_eq!(b.calls_to_g, 2 * 6 * 4 * 4);
+    assert_eq!(a.mean_c, Some(1.0));
+}

@@ -1,0 +1,182 @@
+//! Short seeded runs whose qualitative outcome is pinned, and determinism of whole runs.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::AtomicBool;
+
+use stepstone::eval::InProcess;
+use stepstone::experiment::{Experiment, Overrides};
+use stepstone::runner::{self, RunOutcome};
+use stepstone_shared::RewardKind;
+
+fn run(text: &str, workers: usize) -> RunOutcome {
+    let e = Experiment::parse(text, &Overrides::default()).unwrap();
+    runner::run(&e, &InProcess { parallel_teams: false }, workers, &AtomicBool::new(false), &|_, _, _| {}).unwrap()
+}
+
+fn final_mean(outcome: &RunOutcome, reward: RewardKind) -> f64 {
+    let finals: Vec<f64> = outcome
+        .records
+        .iter()
+        .filter(|r| r.unit.reward == reward)
+        .map(|r| r.points.last().unwrap().performance)
+        .collect();
+    finals.iter().sum::<f64>() / finals.len() as f64
+}
+
+#[test]
+fn stateless_step_at_coupling_8_dpp_far_ahead_of_g_and_d() {
+    let outcome = run(
+        "name = \"s\"\ntrials = 8\nseed = 3\nrewards = [\"G\", \"D\", \"Dpp\"]\n[stateless]\ncoupling = 8\nepisodes = 3000",
+        2,
+    );
+    let (g, d, dpp) = (
+        final_mean(&outcome, RewardKind::G),
+        final_mean(&outcome, RewardKind::D),
+        final_mean(&outcome, RewardKind::Dpp),
+    );
+    assert!(dpp > 0.7, "D++ {dpp}");
+    assert!(dpp > g + 0.4 && dpp > d + 0.3, "G {g}, D {d}, D++ {dpp}");
+}
+
+#[test]
+fn rover_coupling_3_dpp_beats_g_after_a_few_hundred_generations() {
+    let outcome = run(
+        "name = \"r\"\ntrials = 6\nseed = 5\nrewards = [\"G\", \"Dpp\"]\n[rover.learner]\ngenerations = 300\n[rover.domain]\ncoupling = 3",
+        2,
+    );
+    let (g, dpp) = (final_mean(&outcome, RewardKind::G), final_mean(&outcome, RewardKind::Dpp));
+    assert!(dpp > 1.1 * g, "G {g}, D++ {dpp}");
+}
+
+fn stepstone(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_stepstone")).args(args).output().unwrap()
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("stepstone-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn read(dir: &Path, file: &str) -> String {
+    std::fs::read_to_string(dir.join(file)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(file).display()))
+}
+
+#[test]
+fn same_seed_same_curves_on_one_and_two_threads() {
+    let base = temp("threads");
+    std::fs::create_dir_all(&base).unwrap();
+    let exp = base.join("tiny.toml");
+    std::fs::write(
+        &exp,
+        "name = \"tiny\"\ntrials = 3\nseed = 11\nrewards = [\"G\", \"D\", \"Dpp\"]\n[rover.learner]\ngenerations = 25\npool_size = 4\n[rover.domain]\nrovers = [2, 2]\nrequirements = [1, 1]\npois = 5",
+    )
+    .unwrap();
+    let (one, two) = (base.join("one"), base.join("two"));
+    for (dir, workers) in [(&one, "1"), (&two, "2")] {
+        let out = stepstone(&[
+            "run",
+            exp.to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+            "--workers",
+            workers,
+            "--no-plots",
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    assert_eq!(read(&one, "curves.csv"), read(&two, "curves.csv"));
+    assert_eq!(read(&one, "summary.json"), read(&two, "summary.json"));
+    // A different seed gives different curves.
+    let other = base.join("other");
+    let out =
+        stepstone(&["run", exp.to_str().unwrap(), "--out", other.to_str().unwrap(), "--seed", "12", "--no-plots"]);
+    assert!(out.status.success());
+    assert_ne!(read(&one, "curves.csv"), read(&other, "curves.csv"));
+    std::fs::remove_dir_all(&base).unwrap();
+}
+
+#[test]
+fn results_folder_is_self_describing() {
+    let dir = temp("folder");
+    let out = stepstone(&["run", "fig5.8", "--trials", "2", "--generations", "5", "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let readme = read(&dir, "README.md");
+    for needle in ["command", "git revision", "CPU", "versions", "wall time", "kernel"] {
+        assert!(readme.contains(needle), "README lacks {needle}:\n{readme}");
+    }
+    let curves = read(&dir, "curves.csv");
+    assert!(curves.starts_with("reward,trial,generation,calls_to_g,performance,mean_c\n"), "{curves}");
+    assert_eq!(curves.lines().count(), 1 + 2 * 5);
+    let summary: serde_json::Value = serde_json::from_str(&read(&dir, "summary.json")).unwrap();
+    assert_eq!(summary["results"][0]["reward"], "Dpp");
+    assert!(summary["results"][0]["final_performance"]["ci95"].is_array());
+    // The resolved config runs again as an experiment file.
+    let config = read(&dir, "config.toml");
+    let again = Experiment::parse(&config, &Overrides::default()).unwrap();
+    assert_eq!(again.trials, 2);
+    for file in ["paths.json", "paths.png", "paths.svg", "learning_curves.png", "calls_per_evaluation.svg"] {
+        assert!(dir.join(file).exists(), "missing {file}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn sweep_adds_its_column_and_the_final_plot() {
+    let dir = temp("sweep");
+    let out = stepstone(&["run", "fig4.4", "--trials", "2", "--generations", "30", "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let curves = read(&dir, "curves.csv");
+    assert!(curves.starts_with("reward,trial,episode,calls_to_g,performance,mean_c,coupling\n"), "{curves}");
+    assert!(curves.lines().any(|l| l.ends_with(",10")));
+    assert!(dir.join("final_vs_coupling.png").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_experiments_fail_with_exit_2_before_any_work() {
+    let base = temp("bad");
+    std::fs::create_dir_all(&base).unwrap();
+    let bad = base.join("bad.toml");
+    let cases = [
+        ("name = \"b\"\nrewards = [\"G\"]\n[rover.domain]\nrovers = [2]\ncoupling = 3", "rover.domain.coupling"),
+        (
+            "name = \"b\"\nrewards = [\"G\"]\n[rover.learner]\ngenerations = 0\n[rover.domain]\ncoupling = 3",
+            "rover.learner.generations",
+        ),
+        (
+            "name = \"b\"\nrewards = [\"G\"]\n[rover.domain]\ncoupling = 3\nobservation_radius = -4.0",
+            "rover.domain.observation_radius",
+        ),
+        ("name = \"b\"\nrewards = [\"G\"]\n[rover.domain\ncoupling = 3", "experiment"),
+    ];
+    for (text, field) in cases {
+        std::fs::write(&bad, text).unwrap();
+        let out_dir = base.join("never");
+        let out = stepstone(&["run", bad.to_str().unwrap(), "--out", out_dir.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{text}: {err}");
+        assert!(err.contains(field), "{text}: {err}");
+        assert!(!out_dir.exists(), "{text}: work started");
+    }
+    let out = stepstone(&["run", "fig9.9"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("preset"));
+    // An unwritable output folder (a path under a regular file).
+    let file = base.join("file");
+    std::fs::write(&file, "x").unwrap();
+    let out = stepstone(&[
+        "run",
+        "fig5.3",
+        "--trials",
+        "1",
+        "--generations",
+        "1",
+        "--out",
+        file.join("sub").to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("sub"));
+    std::fs::remove_dir_all(&base).unwrap();
+}
