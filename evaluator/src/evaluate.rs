@@ -3,6 +3,7 @@
 
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
+use crate::kernel::{Kernel, LANES, LaneRollout};
 use crate::reward::{PoiView, RewardEngine};
 use crate::rollout::Rollout;
 use crate::trajectory::Trajectory;
@@ -40,7 +41,9 @@ pub enum BatchError {
 pub struct Evaluator {
     domain: Domain,
     world: World,
+    kernel: Kernel,
     rollout: Rollout,
+    lanes: LaneRollout,
     rewards: RewardEngine,
     trajectory: Trajectory,
 }
@@ -54,7 +57,9 @@ impl Evaluator {
             domain: domain.clone(),
             trajectory: Trajectory::new(domain.n_rovers(), domain.n_states()),
             world,
+            kernel: Kernel::best(),
             rollout: Rollout::new(),
+            lanes: LaneRollout::new(),
             rewards: RewardEngine::new(),
         }
     }
@@ -62,6 +67,19 @@ impl Evaluator {
     /// An evaluator of the world drawn for the trial seeded `seed`.
     pub fn for_seed(domain: &Domain, seed: u64) -> Evaluator {
         Evaluator::new(domain, World::generate(domain, seed))
+    }
+
+    /// The same evaluator running `kernel`; `None` if this CPU cannot run it. Every kernel
+    /// gives the same bits, so this changes speed only.
+    pub fn with_kernel(mut self, kernel: Kernel) -> Option<Evaluator> {
+        kernel.available().then(|| {
+            self.kernel = kernel;
+            self
+        })
+    }
+
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
     }
 
     pub fn domain(&self) -> &Domain {
@@ -102,14 +120,34 @@ impl Evaluator {
     pub fn evaluate(&mut self, batch: &Batch<'_>, out: &mut [AgentOutcome]) -> Result<(), BatchError> {
         self.check(batch, out.len())?;
         let n = self.domain.n_rovers();
-        for (weights, agents) in batch.weights.chunks_exact(self.team_len()).zip(out.chunks_exact_mut(n)) {
-            self.evaluate_team(weights, batch.failed, batch.kind, agents);
+        if self.kernel == Kernel::Scalar {
+            for (weights, agents) in batch.weights.chunks_exact(self.team_len()).zip(out.chunks_exact_mut(n)) {
+                self.evaluate_team(weights, batch.failed, batch.kind, agents);
+            }
+            return Ok(());
+        }
+        let group = LANES * self.team_len();
+        for (weights, agents) in batch.weights.chunks(group).zip(out.chunks_mut(LANES * n)) {
+            let teams = weights.len() / self.team_len();
+            self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
+            for (lane, team_out) in agents.chunks_exact_mut(n).enumerate() {
+                self.lanes.trajectory(lane, &mut self.trajectory);
+                let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
+                self.rewards.score(
+                    pois,
+                    &self.trajectory,
+                    &self.world.rover_types,
+                    &self.domain.reward,
+                    batch.kind,
+                    team_out,
+                );
+            }
         }
         Ok(())
     }
 
-    /// Evaluates one team (weights already checked); the trajectory stays available through
-    /// [`Evaluator::trajectory`] until the next evaluation.
+    /// Evaluates one team (weights already checked) with the scalar rollout; the trajectory
+    /// stays available through [`Evaluator::trajectory`] until the next evaluation.
     pub fn evaluate_team(
         &mut self,
         weights: &[f32],

@@ -2,6 +2,8 @@
 //!
 //! - [`world`]: POIs and start states drawn from a trial seed.
 //! - [`rollout`]: sensing, policy forward and motion of a team, struct-of-arrays, `f32`.
+//! - [`kernel`]: the same rollout for 16 teams at once, one per SIMD lane, bit-identical.
+//! - [`math`]: `exp` and `sigmoid` from correctly rounded operations only.
 //! - [`reward`]: G, D and D++ (Algorithms 3 and 4) on a recorded trajectory, the fast path.
 //! - [`evaluate`]: the batched [`Evaluator`] the learner and the evaluator process call.
 //! - [`reference`]: the plain `f64` reference that follows SPEC.md line by line, for tests
@@ -11,6 +13,8 @@
 //! [`World::generate`], from the trial seed's world stream.
 
 pub mod evaluate;
+pub mod kernel;
+pub mod math;
 pub mod reference;
 pub mod reward;
 pub mod rollout;
@@ -18,9 +22,7 @@ pub mod trajectory;
 pub mod world;
 
 pub use evaluate::{Batch, BatchError, Evaluator};
+pub use kernel::Kernel;
 pub use reward::{PoiView, RewardEngine};
 pub use trajectory::Trajectory;
 pub use world::World;
-
-/// The name of the evaluation kernel this build runs, recorded in every results folder.
-pub const KERNEL: &str = "scalar-f32";

@@ -66,11 +66,7 @@ pub fn quadrant(u: f32, v: f32) -> usize {
     }
 }
 
-/// `1 / (1 + exp(-x))`.
-#[inline]
-pub fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
+pub use crate::math::sigmoid;
 
 /// Scratch space for rollouts of one team size; reused across teams so steady state allocates
 /// nothing.
@@ -167,14 +163,19 @@ pub fn forward(hidden_units: usize, weights: &[f32], inputs: &[f32], hidden: &mu
         let (b1, rest) = rest.split_at(hidden_units);
         let (w2, b2) = rest.split_at(N_OUTPUTS * hidden_units);
         let s = &inputs[j * N_INPUTS..(j + 1) * N_INPUTS];
+        // Explicit left-to-right sums from 0.0: the lane kernel sums in the same order.
         for (k, h) in hidden.iter_mut().enumerate() {
-            let row = &w1[k * N_INPUTS..(k + 1) * N_INPUTS];
-            let acc: f32 = row.iter().zip(s).map(|(a, b)| a * b).sum();
+            let mut acc = 0.0f32;
+            for i in 0..N_INPUTS {
+                acc += w1[k * N_INPUTS + i] * s[i];
+            }
             *h = sigmoid(acc + b1[k]);
         }
         for m in 0..N_OUTPUTS {
-            let row = &w2[m * hidden_units..(m + 1) * hidden_units];
-            let acc: f32 = row.iter().zip(hidden.iter()).map(|(a, b)| a * b).sum();
+            let mut acc = 0.0f32;
+            for k in 0..hidden_units {
+                acc += w2[m * hidden_units + k] * hidden[k];
+            }
             outputs[j * N_OUTPUTS + m] = sigmoid(acc + b2[m]);
         }
     }

@@ -1,4 +1,5 @@
 //! The `f32` rollout against the `f64` reference, and determinism of evaluation.
+#![allow(clippy::print_stderr)]
 
 use rand::RngExt;
 use rand_distr::StandardNormal;
@@ -113,7 +114,7 @@ fn states_really_differ_from_step_to_step() {
     let mut evaluator = Evaluator::for_seed(&d, 3);
     let weights = random_weights(evaluator.team_len(), 3);
     let mut out = vec![AgentOutcome::default(); d.n_rovers()];
-    evaluator.evaluate_team(&weights, &vec![false; 12], RewardKind::G, &mut out);
+    evaluator.evaluate_team(&weights, &[false; 12], RewardKind::G, &mut out);
     let states = evaluator.trajectory().to_states();
     assert_eq!(states.len(), 21);
     for t in 1..states.len() {

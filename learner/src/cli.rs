@@ -24,6 +24,31 @@ pub enum Command {
     Run(RunArgs),
     /// List the shipped presets.
     Presets,
+    /// Team evaluations per second of the fast path and of the scalar reference.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Rovers per team (POIs scale alike unless --pois is given).
+    #[arg(long, default_value_t = 12)]
+    pub rovers: u32,
+    #[arg(long)]
+    pub pois: Option<u32>,
+    #[arg(long, default_value_t = 3)]
+    pub coupling: u32,
+    /// Teams per batch.
+    #[arg(long, default_value_t = 30)]
+    pub teams: u32,
+    /// Seconds per measurement (six measurements in all).
+    #[arg(long, default_value_t = 2.0)]
+    pub seconds: f64,
+    /// The rollout kernel of the fast path [default: the fastest this CPU runs].
+    #[arg(long)]
+    pub kernel: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -48,6 +73,10 @@ pub struct RunArgs {
     /// Do not draw plots.
     #[arg(long)]
     pub no_plots: bool,
+    /// The rollout kernel: scalar, baseline, avx2, avx512 [default: the fastest this CPU runs].
+    /// All give bit-identical results.
+    #[arg(long)]
+    pub kernel: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]

@@ -4,7 +4,7 @@
 //! is a pure function of (world, weights, failures, reward kind).
 
 use rayon::prelude::*;
-use stepstone_evaluator::{Batch, Evaluator};
+use stepstone_evaluator::{Batch, Evaluator, Kernel};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 /// Opens evaluation sessions, one per world.
@@ -39,6 +39,21 @@ pub trait Session: Send {
 pub struct InProcess {
     /// Split each batch over the rayon pool (useful when fewer trials than threads run).
     pub parallel_teams: bool,
+    /// The rollout kernel (all give the same bits).
+    pub kernel: Kernel,
+}
+
+impl InProcess {
+    /// The fastest kernel of this CPU, batches not split.
+    pub fn new() -> InProcess {
+        InProcess { parallel_teams: false, kernel: Kernel::best() }
+    }
+}
+
+impl Default for InProcess {
+    fn default() -> Self {
+        InProcess::new()
+    }
 }
 
 impl Backend for InProcess {
@@ -69,19 +84,19 @@ impl Session for InProcessSession {
     ) -> anyhow::Result<()> {
         let batch = Batch { weights, failed, kind };
         let teams = self.evaluator.check(&batch, out.len())?;
-        if !self.parallel || teams < 4 {
+        if !self.parallel || teams <= stepstone_evaluator::kernel::LANES {
             self.evaluator.evaluate(&batch, out)?;
             return Ok(());
         }
+        // Whole lane groups per task, so the split never changes what a kernel computes.
         let n = self.evaluator.domain().n_rovers();
+        let group = stepstone_evaluator::kernel::LANES;
         let team_len = self.evaluator.team_len();
         let template = &self.evaluator;
-        weights.par_chunks_exact(team_len).zip(out.par_chunks_exact_mut(n)).for_each_init(
+        weights.par_chunks(group * team_len).zip(out.par_chunks_mut(group * n)).try_for_each_init(
             || template.clone(),
-            |evaluator, (team, agents)| {
-                evaluator.evaluate_team(team, failed, kind, agents);
-            },
-        );
+            |evaluator, (teams, agents)| evaluator.evaluate(&Batch { weights: teams, failed, kind }, agents),
+        )?;
         Ok(())
     }
 

@@ -338,7 +338,7 @@ mod tests {
             (format!("{rover}rovers = [3, 1]\nrequirements = [1, 2]"), "rover.domain.requirements"),
             (format!("{rover}coupling = 3\nobservation_radius = -1.0"), "rover.domain.observation_radius"),
             (format!("{rover}coupling = 3\n[rover.learner]\ngenerations = 0"), "rover.learner.generations"),
-            (format!("name = \"x\"\nrewards = [\"E\"]\n[rover.domain]\ncoupling = 3"), "rewards"),
+            ("name = \"x\"\nrewards = [\"E\"]\n[rover.domain]\ncoupling = 3".to_string(), "rewards"),
             ("name = \"x\"\nrewards = [\"G\"]\n[stateless]\ncoupling = 0".to_string(), "stateless.coupling"),
             ("name = \"x\"\nrewards = [\"G\"]".to_string(), "rover"),
             ("name = \"x\"\nrewards = [\"G\"]\ntrials = 0\n[stateless]".to_string(), "trials"),

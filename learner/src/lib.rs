@@ -1,5 +1,6 @@
 //! stepstone's learners, experiments and command line.
 
+pub mod bench;
 pub mod ccea;
 pub mod cli;
 pub mod commands;

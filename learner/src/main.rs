@@ -8,6 +8,7 @@ fn main() {
     let result: Result<(), Failure> = match &cli.command {
         Command::Score(args) => commands::score::run(args),
         Command::Run(args) => commands::run::run(args),
+        Command::Bench(args) => commands::bench::run(args),
         Command::Presets => {
             let lines: Vec<String> = stepstone::experiment::PRESETS
                 .iter()

@@ -257,6 +257,18 @@ impl Provenance {
     }
 }
 
+/// The CPU model name (from `/proc/cpuinfo`), or the architecture.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
 fn shell_quote(arg: &str) -> String {
     if arg.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,".contains(c)) {
         arg.to_string()

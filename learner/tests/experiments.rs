@@ -11,7 +11,7 @@ use stepstone_shared::RewardKind;
 
 fn run(text: &str, workers: usize) -> RunOutcome {
     let e = Experiment::parse(text, &Overrides::default()).unwrap();
-    runner::run(&e, &InProcess { parallel_teams: false }, workers, &AtomicBool::new(false), &|_, _, _| {}).unwrap()
+    runner::run(&e, &InProcess::new(), workers, &AtomicBool::new(false), &|_, _, _| {}).unwrap()
 }
 
 fn final_mean(outcome: &RunOutcome, reward: RewardKind) -> f64 {

@@ -22,6 +22,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     if args.workers == Some(0) {
         return Err(Failure::input("--workers: must be at least 1"));
     }
+    let kernel = super::kernel_arg(args.kernel.as_deref())?;
     let workers = args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
     results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
@@ -30,7 +31,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     let stop = Arc::new(AtomicBool::new(false));
     install_interrupt_handler(Arc::clone(&stop));
     let units = runner::units(&experiment).len();
-    let backend = InProcess { parallel_teams: units < workers };
+    let backend = InProcess { parallel_teams: units < workers, kernel };
     let log = Log::new(units, &experiment.name);
     log.line(&format!(
         "{}: {} trials ({} rewards x {} settings x {} trials), {} workers, writing {}",
@@ -45,7 +46,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     let outcome =
         runner::run(&experiment, &backend, workers, &stop, &|done, planned, unit| log.progress(done, planned, unit))?;
     log.finish();
-    let provenance = Provenance::collect(backend.name(), stepstone_evaluator::KERNEL.to_string(), workers);
+    let provenance = Provenance::collect(backend.name(), kernel.name().to_string(), workers);
     write_results(&dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
     log.line(&format!(
         "{}: {} of {} trials in {:.1} s -> {}",

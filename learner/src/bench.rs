@@ -1,0 +1,167 @@
+//! `stepstone bench`: team evaluations per second of the fast path and of the scalar
+//! reference, in one run, for G, D and D++.
+
+use std::time::{Duration, Instant};
+
+use rand::RngExt;
+use rand_distr::StandardNormal;
+use serde::Serialize;
+use stepstone_evaluator::reference;
+use stepstone_evaluator::{Batch, Evaluator, World};
+use stepstone_shared::rng::{Stream, stream_rng};
+use stepstone_shared::{AgentOutcome, Domain, DomainConfig, RewardKind};
+
+/// The benchmark setting.
+#[derive(Clone, Debug, Serialize)]
+pub struct Setting {
+    pub rovers: u32,
+    pub pois: u32,
+    pub coupling: u32,
+    pub steps: u32,
+    pub hidden: u32,
+    pub teams: u32,
+    pub kernel: String,
+    pub cpu: String,
+}
+
+/// Rates in team evaluations per second.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Rates {
+    #[serde(rename = "G")]
+    pub g: f64,
+    #[serde(rename = "D")]
+    pub d: f64,
+    #[serde(rename = "Dpp")]
+    pub dpp: f64,
+}
+
+impl Rates {
+    fn set(&mut self, kind: RewardKind, rate: f64) {
+        match kind {
+            RewardKind::G => self.g = rate,
+            RewardKind::D => self.d = rate,
+            RewardKind::Dpp => self.dpp = rate,
+        }
+    }
+
+    pub fn get(&self, kind: RewardKind) -> f64 {
+        match kind {
+            RewardKind::G => self.g,
+            RewardKind::D => self.d,
+            RewardKind::Dpp => self.dpp,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub setting: Setting,
+    pub fast: Rates,
+    pub reference: Rates,
+}
+
+impl Setting {
+    pub fn standard() -> Setting {
+        Setting {
+            rovers: 12,
+            pois: 10,
+            coupling: 3,
+            steps: 20,
+            hidden: 9,
+            teams: 30,
+            kernel: stepstone_evaluator::Kernel::best().name().to_string(),
+            cpu: String::new(),
+        }
+    }
+
+    pub fn domain(&self) -> Result<Domain, stepstone_shared::ConfigError> {
+        DomainConfig {
+            rovers: vec![self.rovers],
+            pois: self.pois,
+            coupling: Some(self.coupling),
+            steps: self.steps,
+            hidden: self.hidden,
+            ..DomainConfig::default()
+        }
+        .validate()
+    }
+}
+
+/// `N(0, 1)` weights for `teams` teams.
+pub fn random_weights(domain: &Domain, teams: usize, seed: u64) -> Vec<f32> {
+    let mut rng = stream_rng(seed, Stream::Init, 0);
+    (0..teams * domain.n_rovers() * domain.n_weights()).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+}
+
+/// Runs `body` (which evaluates `per_call` teams) repeatedly for about `budget`, in rounds,
+/// and returns the median rate over rounds, in teams per second.
+fn rate(budget: Duration, per_call: usize, mut body: impl FnMut()) -> f64 {
+    body(); // warm-up
+    let start = Instant::now();
+    let mut rounds = Vec::new();
+    while start.elapsed() < budget || rounds.len() < 3 {
+        let t = Instant::now();
+        let mut calls = 0;
+        while t.elapsed() < budget / 10 || calls == 0 {
+            body();
+            calls += 1;
+        }
+        rounds.push((calls * per_call) as f64 / t.elapsed().as_secs_f64());
+    }
+    rounds.sort_by(f64::total_cmp);
+    rounds[rounds.len() / 2]
+}
+
+/// Measures the fast path and the reference on `setting`, `budget` per measurement.
+pub fn run(setting: &Setting, budget: Duration) -> Result<Report, String> {
+    let domain = setting.domain().map_err(|e| e.to_string())?;
+    let world = World::generate(&domain, 1);
+    let teams = setting.teams as usize;
+    let weights = random_weights(&domain, teams, 1);
+    let failed = vec![false; domain.n_rovers()];
+    let mut fast = Rates::default();
+    let mut slow = Rates::default();
+    let kernel = stepstone_evaluator::Kernel::from_name(&setting.kernel).ok_or("unknown kernel")?;
+    let mut evaluator = Evaluator::new(&domain, world.clone()).with_kernel(kernel).ok_or("kernel does not run here")?;
+    let mut out = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+    let pois = reference::pois_of(&world);
+    let types: Vec<usize> = world.rover_types.iter().map(|&t| t as usize).collect();
+    let team_len = domain.n_rovers() * domain.n_weights();
+    for kind in RewardKind::ALL {
+        let batch = Batch { weights: &weights, failed: &failed, kind };
+        evaluator.check(&batch, out.len()).map_err(|e| e.to_string())?;
+        fast.set(
+            kind,
+            rate(budget, teams, || {
+                evaluator.evaluate(&batch, &mut out).expect("checked");
+                std::hint::black_box(&out);
+            }),
+        );
+        // The reference evaluates one team per call, cycling through the batch.
+        let mut next = 0;
+        slow.set(
+            kind,
+            rate(budget, 1, || {
+                let team = &weights[next * team_len..(next + 1) * team_len];
+                next = (next + 1) % teams;
+                let states = reference::rollout(&domain, &world, team, &failed);
+                let params = &domain.reward;
+                let value = match kind {
+                    RewardKind::G => {
+                        reference::global(&pois, &states, &types, params, &reference::Counterfactual::None)
+                    }
+                    RewardKind::D => {
+                        (0..types.len()).map(|i| reference::difference(&pois, &states, &types, params, i)).sum()
+                    }
+                    RewardKind::Dpp => {
+                        (0..types.len()).map(|i| reference::rewards(&pois, &states, &types, params, i).dpp).sum()
+                    }
+                };
+                std::hint::black_box(value);
+            }),
+        );
+    }
+    let mut setting = setting.clone();
+    setting.cpu = crate::results::cpu_model();
+    Ok(Report { setting, fast, reference: slow })
+}

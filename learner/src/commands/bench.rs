@@ -1,0 +1,46 @@
+//! `stepstone bench`: fast path against the reference, in one run.
+
+use std::time::Duration;
+
+use stepstone_shared::RewardKind;
+
+use crate::bench::{self, Setting};
+use crate::cli::BenchArgs;
+use crate::failure::Failure;
+use crate::output::print_line;
+
+pub fn run(args: &BenchArgs) -> Result<(), Failure> {
+    if !(args.seconds.is_finite() && args.seconds > 0.0) {
+        return Err(Failure::input("--seconds: must be a number > 0"));
+    }
+    let setting = Setting {
+        rovers: args.rovers,
+        // The standard setting has 10 POIs for 12 rovers; other sizes scale alike.
+        pois: args.pois.unwrap_or(((args.rovers as f64) * 10.0 / 12.0).round().max(1.0) as u32),
+        coupling: args.coupling,
+        teams: args.teams,
+        kernel: super::kernel_arg(args.kernel.as_deref())?.name().to_string(),
+        ..Setting::standard()
+    };
+    setting.domain().map_err(|e| Failure::input(e.to_string()))?;
+    if args.teams == 0 {
+        return Err(Failure::input("--teams: must be at least 1"));
+    }
+    let report = bench::run(&setting, Duration::from_secs_f64(args.seconds)).map_err(Failure::Runtime)?;
+    if args.json {
+        return print_line(&serde_json::to_string(&report).map_err(|e| Failure::runtime(e.to_string()))?);
+    }
+    let s = &report.setting;
+    let mut lines = vec![
+        format!(
+            "setting: {} rovers, {} POIs, coupling {}, {} steps, {} hidden, batches of {} teams; kernel {}; {}",
+            s.rovers, s.pois, s.coupling, s.steps, s.hidden, s.teams, s.kernel, s.cpu
+        ),
+        format!("{:6} {:>16} {:>16} {:>10} {:>12}", "reward", "fast teams/s", "reference/s", "ratio", "us/team"),
+    ];
+    for kind in RewardKind::ALL {
+        let (f, r) = (report.fast.get(kind), report.reference.get(kind));
+        lines.push(format!("{:6} {:>16.0} {:>16.0} {:>9.1}x {:>12.2}", kind.name(), f, r, f / r, 1e6 / f));
+    }
+    print_line(&lines.join("\n"))
+}
