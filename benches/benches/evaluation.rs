@@ -1,1 +1,104 @@
-fn main() {}
+//! Criterion benchmarks of the evaluation hot path, standard setting (12 rovers, 10 POIs,
+//! coupling 3, 20 steps, 9 hidden units, batches of 30 teams). Setup is untimed.
+
+use std::hint::black_box;
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use stepstone_evaluator::kernel::{Kernel, LANES, LaneRollout};
+use stepstone_evaluator::rollout::{Rollout, TeamState, forward, sense};
+use stepstone_evaluator::{Batch, Evaluator, PoiView, RewardEngine, Trajectory, World};
+use stepstone_shared::rng::{Stream, stream_rng};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+fn domain(text: &str) -> Domain {
+    Domain::from_toml(text).expect("valid bench domain")
+}
+
+fn weights(len: usize) -> Vec<f32> {
+    use rand::RngExt;
+    let mut rng = stream_rng(1, Stream::Init, 0);
+    (0..len).map(|_| rng.sample::<f32, _>(rand_distr::StandardNormal)).collect()
+}
+
+fn rollout(c: &mut Criterion) {
+    let d = domain("coupling = 3");
+    let world = World::generate(&d, 1);
+    let team = d.n_rovers() * d.n_weights();
+    let w = weights(LANES * team);
+    let failed = vec![false; d.n_rovers()];
+    let mut g = c.benchmark_group("rollout");
+    g.throughput(Throughput::Elements(1));
+    let mut scalar = Rollout::new();
+    let mut traj = Trajectory::default();
+    g.bench_function("scalar", |b| b.iter(|| scalar.run(&d, &world, black_box(&w[..team]), &failed, &mut traj)));
+    g.throughput(Throughput::Elements(LANES as u64));
+    for kernel in [Kernel::Baseline, Kernel::Avx2, Kernel::Avx512].into_iter().filter(|k| k.available()) {
+        let mut lanes = LaneRollout::new();
+        g.bench_function(format!("lanes/{}", kernel.name()), |b| {
+            b.iter(|| lanes.run(kernel, &d, &world, black_box(&w), LANES, &failed))
+        });
+    }
+    g.finish();
+
+    let mut g = c.benchmark_group("rollout/parts");
+    g.throughput(Throughput::Elements(1));
+    let state = TeamState::start(&world);
+    let mut inputs = vec![0.0; d.n_rovers() * 8];
+    g.bench_function("sense/scalar", |b| b.iter(|| sense(&world, 1.0, black_box(&state), &mut inputs)));
+    let mut hidden = vec![0.0; d.hidden];
+    let mut outputs = vec![0.0; d.n_rovers() * 2];
+    g.bench_function("forward/scalar", |b| {
+        b.iter(|| forward(d.hidden, black_box(&w[..team]), &inputs, &mut hidden, &mut outputs))
+    });
+    g.finish();
+}
+
+fn rewards(c: &mut Criterion) {
+    for (name, text) in
+        [("homogeneous", "coupling = 3"), ("heterogeneous", "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 3]")]
+    {
+        let d = domain(text);
+        let mut e = Evaluator::for_seed(&d, 1);
+        let w = weights(e.team_len());
+        let mut out = vec![AgentOutcome::default(); d.n_rovers()];
+        e.evaluate_team(&w, &vec![false; d.n_rovers()], RewardKind::G, &mut out);
+        let traj = e.trajectory().clone();
+        let world = e.world().clone();
+        let pois = PoiView { x: &world.poi_x, y: &world.poi_y, value: &world.poi_value };
+        let mut engine = RewardEngine::new();
+        let mut g = c.benchmark_group(format!("reward/{name}"));
+        g.throughput(Throughput::Elements(1));
+        for kind in RewardKind::ALL {
+            g.bench_function(kind.name(), |b| {
+                b.iter(|| engine.score(pois, black_box(&traj), &world.rover_types, &d.reward, kind, &mut out))
+            });
+        }
+        g.finish();
+    }
+}
+
+fn team(c: &mut Criterion) {
+    let d = domain("coupling = 3");
+    let mut e = Evaluator::for_seed(&d, 1);
+    let teams = 30;
+    let w = weights(teams * e.team_len());
+    let failed = vec![false; d.n_rovers()];
+    let mut out = vec![AgentOutcome::default(); teams * d.n_rovers()];
+    let mut g = c.benchmark_group("team/batched");
+    g.throughput(Throughput::Elements(teams as u64));
+    for kind in RewardKind::ALL {
+        g.bench_function(kind.name(), |b| {
+            b.iter(|| {
+                e.evaluate(&Batch { weights: black_box(&w), failed: &failed, kind }, &mut out).expect("valid batch")
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(30).measurement_time(std::time::Duration::from_secs(3)).warm_up_time(std::time::Duration::from_secs(1));
+    targets = rollout, rewards, team
+}
+criterion_main!(benches);

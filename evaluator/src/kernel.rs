@@ -8,7 +8,7 @@
 
 use stepstone_shared::{Domain, WorldBounds};
 
-use crate::math::sigmoid;
+use crate::math::{select, sigmoid_lanes};
 use crate::rollout::{MIN_TURN_STEP, N_INPUTS, N_OUTPUTS};
 use crate::trajectory::Trajectory;
 use crate::world::World;
@@ -167,7 +167,6 @@ fn run_lanes(s: &mut LaneRollout, domain: &Domain, world: &World, weights: &[f32
         v.clear();
         v.resize(n, ZERO);
     }
-    s.weights.clear();
     s.weights.resize(n * nw, ZERO);
     s.inputs.resize(n * N_INPUTS, ZERO);
     s.hidden.resize(hidden, ZERO);
@@ -179,9 +178,19 @@ fn run_lanes(s: &mut LaneRollout, domain: &Domain, world: &World, weights: &[f32
     s.traj_y.resize(domain.n_states() * n, ZERO);
     // Transpose the weights: lane l of row (j, w) is team l's weight w of rover j. Lanes past
     // `teams` keep zero weights and are never read back.
-    for (l, team) in weights.chunks_exact(n * nw).take(teams).enumerate() {
-        for (row, &w) in s.weights.iter_mut().zip(team) {
-            row[l] = w;
+    // Row by row (contiguous stores, strided loads): a scatter per team was 17% of the kernel.
+    let team_len = n * nw;
+    if teams == LANES {
+        for (r, row) in s.weights.iter_mut().enumerate() {
+            for l in 0..LANES {
+                row[l] = weights[l * team_len + r];
+            }
+        }
+    } else {
+        for (r, row) in s.weights.iter_mut().enumerate() {
+            for l in 0..LANES {
+                row[l] = if l < teams { weights[l * team_len + r] } else { 0.0 };
+            }
         }
     }
     for j in 0..n {
@@ -208,14 +217,15 @@ fn run_lanes(s: &mut LaneRollout, domain: &Domain, world: &World, weights: &[f32
 fn add_quadrant(acc: &mut [Lanes], u: &Lanes, v: &Lanes, value: &Lanes) {
     for l in 0..LANES {
         let (u, v, val) = (u[l], v[l], value[l]);
-        let q1 = u <= 0.0 && v > 0.0;
-        let q2 = u < 0.0 && v <= 0.0;
-        let q3 = u >= 0.0 && v < 0.0;
-        let q0 = !(q1 || q2 || q3);
-        acc[0][l] += if q0 { val } else { 0.0 };
-        acc[1][l] += if q1 { val } else { 0.0 };
-        acc[2][l] += if q2 { val } else { 0.0 };
-        acc[3][l] += if q3 { val } else { 0.0 };
+        // Bitwise `&`, not `&&`: no short-circuit branches inside the lane loop.
+        let q1 = (u <= 0.0) & (v > 0.0);
+        let q2 = (u < 0.0) & (v <= 0.0);
+        let q3 = (u >= 0.0) & (v < 0.0);
+        let q0 = !(q1 | q2 | q3);
+        acc[0][l] += select(q0, val, 0.0);
+        acc[1][l] += select(q1, val, 0.0);
+        acc[2][l] += select(q2, val, 0.0);
+        acc[3][l] += select(q3, val, 0.0);
     }
 }
 
@@ -283,8 +293,9 @@ fn forward(s: &mut LaneRollout, hidden: usize, nw: usize) {
                 }
             }
             for l in 0..LANES {
-                h[l] = sigmoid(acc[l] + b1[k][l]);
+                h[l] = acc[l] + b1[k][l];
             }
+            sigmoid_lanes(h);
         }
         for m in 0..N_OUTPUTS {
             let mut acc = ZERO;
@@ -296,8 +307,9 @@ fn forward(s: &mut LaneRollout, hidden: usize, nw: usize) {
             }
             let out = &mut s.outputs[j * N_OUTPUTS + m];
             for l in 0..LANES {
-                out[l] = sigmoid(acc[l] + b2[m][l]);
+                out[l] = acc[l] + b2[m][l];
             }
+            sigmoid_lanes(out);
         }
     }
 }
@@ -321,9 +333,11 @@ fn motion(s: &mut LaneRollout, domain: &Domain, failed: &[bool]) {
             y[l] += dy;
             let len = (dx * dx + dy * dy).sqrt();
             let turn = len > MIN_TURN_STEP;
-            c[l] = if turn { dx / len } else { c[l] };
-            sn[l] = if turn { dy / len } else { sn[l] };
-            if clamp {
+            c[l] = select(turn, dx / len, c[l]);
+            sn[l] = select(turn, dy / len, sn[l]);
+        }
+        if clamp {
+            for l in 0..LANES {
                 x[l] = x[l].clamp(0.0, domain.width);
                 y[l] = y[l].clamp(0.0, domain.height);
             }

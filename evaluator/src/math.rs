@@ -13,8 +13,10 @@ pub fn exp(x: f32) -> f32 {
     // Round to nearest (even) by the 1.5 * 2^23 trick: exact for |t| < 2^22, vectorises
     // without SSE4.1.
     const ROUND: f32 = 12_582_912.0;
-    let x = x.clamp(-87.3, 88.3);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    // max/min rather than clamp: the lane version below uses the same, NaN included.
+    let x = x.max(-87.3).min(88.3);
+    let shifted = x * LOG2E + ROUND;
+    let n = shifted - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let mut p = 1.987_569_1e-4f32;
     p = p * r + 1.398_199_9e-3;
@@ -23,7 +25,10 @@ pub fn exp(x: f32) -> f32 {
     p = p * r + 0.166_666_65;
     p = p * r + 0.5;
     let y = p * (r * r) + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // `shifted`'s low mantissa bits hold n itself (its ulp is 1): integer ops build 2^n, where
+    // a float-to-int conversion would not vectorise (Rust's `as` saturates).
+    let n_bits = shifted.to_bits().wrapping_sub(ROUND.to_bits());
+    let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
     y * scale
 }
 
@@ -31,6 +36,52 @@ pub fn exp(x: f32) -> f32 {
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
+}
+
+/// [`sigmoid`] of every lane, in place: the same operations in the same order per lane, split
+/// into whole-array stages that the compiler vectorises (one loop holding all of `exp` it
+/// does not).
+#[inline(always)]
+pub fn sigmoid_lanes<const L: usize>(v: &mut [f32; L]) {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0;
+    let mut x = [0.0f32; L];
+    let mut shifted = [0.0f32; L];
+    let mut r = [0.0f32; L];
+    let mut p = [0.0f32; L];
+    for l in 0..L {
+        x[l] = (-v[l]).max(-87.3).min(88.3);
+    }
+    for l in 0..L {
+        shifted[l] = x[l] * LOG2E + ROUND;
+    }
+    for l in 0..L {
+        let n = shifted[l] - ROUND;
+        r[l] = (x[l] - n * LN2_HI) - n * LN2_LO;
+    }
+    for l in 0..L {
+        let mut q = 1.987_569_1e-4f32;
+        q = q * r[l] + 1.398_199_9e-3;
+        q = q * r[l] + 8.333_452e-3;
+        q = q * r[l] + 4.166_579_6e-2;
+        q = q * r[l] + 0.166_666_65;
+        q = q * r[l] + 0.5;
+        p[l] = q * (r[l] * r[l]) + r[l] + 1.0;
+    }
+    for l in 0..L {
+        let n_bits = shifted[l].to_bits().wrapping_sub(ROUND.to_bits());
+        let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
+        v[l] = 1.0 / (1.0 + p[l] * scale);
+    }
+}
+
+/// `if mask { a } else { b }` by bits: always a blend, never a branch.
+#[inline(always)]
+pub fn select(mask: bool, a: f32, b: f32) -> f32 {
+    let m = (mask as u32).wrapping_neg();
+    f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
 }
 
 #[cfg(test)]
@@ -51,5 +102,22 @@ mod tests {
         assert_eq!(exp(0.0), 1.0);
         assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) == 1.0);
         assert!((sigmoid(0.0) - 0.5).abs() < 1e-7);
+    }
+
+    #[test]
+    fn lane_sigmoid_has_the_scalar_bits() {
+        let mut x = [0.0f32; 64];
+        for (k, v) in x.iter_mut().enumerate() {
+            *v = (k as f32 - 32.0) * 3.7 + 0.01;
+        }
+        x[0] = f32::NAN;
+        x[1] = f32::INFINITY;
+        x[2] = f32::NEG_INFINITY;
+        x[3] = -0.0;
+        let mut lanes = x;
+        sigmoid_lanes(&mut lanes);
+        for (a, b) in x.iter().zip(&lanes) {
+            assert_eq!(sigmoid(*a).to_bits(), b.to_bits(), "x = {a}");
+        }
     }
 }

@@ -113,7 +113,7 @@ fn rate(budget: Duration, per_call: usize, mut body: impl FnMut()) -> f64 {
 }
 
 /// Measures the fast path and the reference on `setting`, `budget` per measurement.
-pub fn run(setting: &Setting, budget: Duration) -> Result<Report, String> {
+pub fn run(setting: &Setting, budget: Duration, with_reference: bool) -> Result<Report, String> {
     let domain = setting.domain().map_err(|e| e.to_string())?;
     let world = World::generate(&domain, 1);
     let teams = setting.teams as usize;
@@ -137,6 +137,9 @@ pub fn run(setting: &Setting, budget: Duration) -> Result<Report, String> {
                 std::hint::black_box(&out);
             }),
         );
+        if !with_reference {
+            continue;
+        }
         // The reference evaluates one team per call, cycling through the batch.
         let mut next = 0;
         slow.set(

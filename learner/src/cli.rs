@@ -49,6 +49,9 @@ pub struct BenchArgs {
     /// The rollout kernel of the fast path [default: the fastest this CPU runs].
     #[arg(long)]
     pub kernel: Option<String>,
+    /// Skip the reference (for large teams, where it takes hours); its rates print as 0.
+    #[arg(long)]
+    pub no_reference: bool,
 }
 
 #[derive(Debug, clap::Args)]

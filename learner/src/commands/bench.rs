@@ -26,7 +26,8 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
     if args.teams == 0 {
         return Err(Failure::input("--teams: must be at least 1"));
     }
-    let report = bench::run(&setting, Duration::from_secs_f64(args.seconds)).map_err(Failure::Runtime)?;
+    let report =
+        bench::run(&setting, Duration::from_secs_f64(args.seconds), !args.no_reference).map_err(Failure::Runtime)?;
     if args.json {
         return print_line(&serde_json::to_string(&report).map_err(|e| Failure::runtime(e.to_string()))?);
     }
