@@ -18,6 +18,7 @@ pub mod math;
 pub mod reference;
 pub mod reward;
 pub mod rollout;
+pub mod server;
 pub mod trajectory;
 pub mod world;
 

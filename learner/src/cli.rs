@@ -70,9 +70,19 @@ pub struct RunArgs {
     /// The results folder [default: results/<date>-<experiment>].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Worker threads [default: one per available CPU].
+    /// Evaluator processes (threads with --in-process) [default: one per available CPU].
     #[arg(long)]
     pub workers: Option<usize>,
+    /// Evaluate inside this process (rayon threads), with no evaluator processes.
+    #[arg(long)]
+    pub in_process: bool,
+    /// Do not pin evaluator processes to cores.
+    #[arg(long)]
+    pub no_pin: bool,
+    /// The iceoryx2 service name of this run, so that `stepstone-evaluator --service NAME`
+    /// started by hand can attach [default: a fresh name per run].
+    #[arg(long)]
+    pub service: Option<String>,
     /// Do not draw plots.
     #[arg(long)]
     pub no_plots: bool,

@@ -7,6 +7,7 @@ pub mod commands;
 pub mod eval;
 pub mod experiment;
 pub mod failure;
+pub mod ipc;
 pub mod output;
 pub mod plots;
 pub mod results;

@@ -220,6 +220,36 @@ impl Domain {
         self.steps + 1
     }
 
+    /// The config this domain was validated from (round-trips through [`DomainConfig::validate`]).
+    pub fn to_config(&self) -> DomainConfig {
+        let homogeneous = self.rovers_per_type.len() == 1;
+        DomainConfig {
+            width: self.width,
+            height: self.height,
+            pois: self.n_pois as u32,
+            poi_value: self.poi_value,
+            min_poi_separation: self.min_poi_separation,
+            rovers: self.rovers_per_type.clone(),
+            start_box: self.start_box,
+            steps: self.steps as u32,
+            hidden: self.hidden as u32,
+            coupling: homogeneous.then(|| self.reward.requirements[0]),
+            requirements: (!homogeneous).then(|| self.reward.requirements.clone()),
+            observation_radius: self.reward.observation_radius,
+            min_distance: self.reward.min_distance,
+            max_step: self.max_step,
+            include_initial: self.reward.include_initial,
+            time_aggregation: self.reward.time_aggregation,
+            distance_aggregation: self.reward.distance_aggregation,
+            bounds: self.bounds,
+        }
+    }
+
+    /// This domain as TOML, e.g. to send it to another process.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(&self.to_config()).expect("a domain config always encodes")
+    }
+
     /// Parses and validates a TOML domain table.
     pub fn from_toml(text: &str) -> Result<Domain, ConfigError> {
         let raw: DomainConfig =
@@ -419,6 +449,16 @@ mod tests {
         }
         let err = parse("coupling = 3\ncuopling = 2").unwrap_err();
         assert!(err.message.contains("cuopling"), "{err}");
+    }
+
+    #[test]
+    fn domains_round_trip_through_toml() {
+        for text in
+            ["coupling = 3", "rovers = [2, 1, 2]\nrequirements = [1, 0, 2]\npoi_value = 2.5\nbounds = \"clamp\""]
+        {
+            let d = parse(text).unwrap();
+            assert_eq!(Domain::from_toml(&d.to_toml()).unwrap(), d);
+        }
     }
 
     #[test]

@@ -8,6 +8,7 @@ pub mod config;
 pub mod outcome;
 pub mod rng;
 pub mod score;
+pub mod wire;
 
 pub use config::{
     ConfigError, DistanceAggregation, Domain, DomainConfig, PoiValues, RewardParams, TimeAggregation, WorldBounds,

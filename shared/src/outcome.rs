@@ -1,6 +1,7 @@
 //! What an evaluation returns for one agent.
 
 use bytemuck::{Pod, Zeroable};
+use iceoryx2::prelude::ZeroCopySend;
 use serde::{Deserialize, Serialize};
 
 /// Which reward an evaluation is asked for. Each kind includes the ones before it: `D` also
@@ -28,6 +29,20 @@ impl RewardKind {
         }
     }
 
+    /// The code used on the wire (`BatchHeader::reward_kind`).
+    pub fn code(self) -> u32 {
+        match self {
+            RewardKind::G => 0,
+            RewardKind::D => 1,
+            RewardKind::Dpp => 2,
+        }
+    }
+
+    /// The kind of a wire code.
+    pub fn from_code(code: u32) -> Option<RewardKind> {
+        RewardKind::ALL.into_iter().find(|k| k.code() == code)
+    }
+
     /// Parses a name as written by [`RewardKind::name`].
     pub fn from_name(name: &str) -> Option<RewardKind> {
         RewardKind::ALL.into_iter().find(|kind| kind.name() == name)
@@ -48,7 +63,8 @@ impl RewardKind {
 ///
 /// `#[repr(C)]` and `Pod` because result blocks are written straight into shared memory.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("stepstone.AgentOutcome.v1")]
 pub struct AgentOutcome {
     /// The team's global reward `G(z)`.
     pub g: f32,

@@ -1,1 +1,65 @@
-fn main() {}
+//! The evaluator process: serves batches of one run's service over iceoryx2.
+//!
+//! `stepstone run` spawns these by itself; started by hand with `--service NAME` (the name
+//! `stepstone run --service NAME` was given), it attaches to a running learner.
+
+use clap::Parser;
+use stepstone_evaluator::kernel::Kernel;
+use stepstone_evaluator::server::{ServeOptions, serve};
+use stepstone_shared::wire::Sizing;
+
+#[derive(Debug, Parser)]
+#[command(name = "stepstone-evaluator", version, about = "stepstone's evaluator process (iceoryx2 zero-copy).")]
+struct Args {
+    /// The run's service name.
+    #[arg(long)]
+    service: String,
+    /// Pin to this CPU core.
+    #[arg(long)]
+    core: Option<usize>,
+    /// Exit when this process (the learner) is gone.
+    #[arg(long)]
+    parent: Option<u32>,
+    /// Evaluator processes the service is sized for (must match the learner's).
+    #[arg(long, default_value_t = stepstone_shared::wire::DEFAULT_SIZING.max_evaluators)]
+    max_evaluators: usize,
+    /// Largest batch part in floats (must match the learner's).
+    #[arg(long, default_value_t = stepstone_shared::wire::DEFAULT_SIZING.max_batch_floats)]
+    max_batch_floats: usize,
+    /// Largest result part in outcomes (must match the learner's).
+    #[arg(long, default_value_t = stepstone_shared::wire::DEFAULT_SIZING.max_result_outcomes)]
+    max_result_outcomes: usize,
+    /// The rollout kernel [default: the fastest this CPU runs].
+    #[arg(long)]
+    kernel: Option<String>,
+}
+
+fn main() {
+    let args = Args::parse();
+    let kernel = match args.kernel.as_deref().map(Kernel::from_name) {
+        None => Kernel::best(),
+        Some(Some(k)) if k.available() => k,
+        Some(_) => fail(2, "--kernel: unknown kernel or not available on this CPU"),
+    };
+    let options = ServeOptions {
+        service: args.service,
+        core: args.core,
+        parent_pid: args.parent,
+        kernel,
+        sizing: Sizing {
+            max_evaluators: args.max_evaluators,
+            max_batch_floats: args.max_batch_floats,
+            max_result_outcomes: args.max_result_outcomes,
+            ..stepstone_shared::wire::DEFAULT_SIZING
+        },
+    };
+    if let Err(e) = serve(&options) {
+        fail(1, &e);
+    }
+}
+
+#[allow(clippy::print_stderr)]
+fn fail(code: i32, message: &str) -> ! {
+    eprintln!("stepstone-evaluator: error: {message}");
+    std::process::exit(code)
+}

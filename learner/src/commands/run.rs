@@ -4,7 +4,7 @@ use std::io::IsTerminal;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use stepstone_shared::RewardKind;
 
@@ -12,6 +12,7 @@ use crate::cli::RunArgs;
 use crate::eval::{Backend, InProcess};
 use crate::experiment::{Experiment, Overrides, Setting};
 use crate::failure::Failure;
+use crate::ipc::{PoolOptions, ProcessPool};
 use crate::plots::{self, Line};
 use crate::results::{self, MeanCurve, Provenance};
 use crate::runner::{self, RunOutcome};
@@ -28,11 +29,26 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
         .map_err(|e| Failure::input(format!("{}: {e}", dir.join("config.toml").display())))?;
 
+    if let Some(name) = &args.service {
+        stepstone_shared::wire::ServiceNames::new(name).map_err(|e| Failure::input(format!("--service: {e}")))?;
+    }
     let stop = Arc::new(AtomicBool::new(false));
     install_interrupt_handler(Arc::clone(&stop));
     let units = runner::units(&experiment).len();
-    let backend = InProcess { parallel_teams: units < workers, kernel };
     let log = Log::new(units, &experiment.name);
+    let (backend, trial_threads): (Box<dyn Backend>, usize) = if args.in_process {
+        (Box::new(InProcess { parallel_teams: units < workers, kernel }), workers)
+    } else {
+        let mut options = PoolOptions::new(workers);
+        options.pin = !args.no_pin;
+        options.service = args.service.clone();
+        options.kernel = kernel;
+        let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        log.line(&format!("{}: {workers} evaluator processes on service {}", experiment.name, pool.service()));
+        // Trial threads mostly wait on evaluators: keep several batches in flight per process.
+        (Box::new(pool), (3 * workers).max(2))
+    };
     log.line(&format!(
         "{}: {} trials ({} rewards x {} settings x {} trials), {} workers, writing {}",
         experiment.name,
@@ -43,10 +59,11 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         workers,
         dir.display()
     ));
-    let outcome =
-        runner::run(&experiment, &backend, workers, &stop, &|done, planned, unit| log.progress(done, planned, unit))?;
+    let outcome = runner::run(&experiment, backend.as_ref(), trial_threads, &stop, &|done, planned, unit| {
+        log.progress(done, planned, unit)
+    })?;
     log.finish();
-    let provenance = Provenance::collect(backend.name(), kernel.name().to_string(), workers);
+    let provenance = Provenance::collect(backend.name(), kernel.name().to_string(), trial_threads);
     write_results(&dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
     log.line(&format!(
         "{}: {} of {} trials in {:.1} s -> {}",

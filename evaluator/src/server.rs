@@ -1,0 +1,217 @@
+//! The evaluator process's loop: receive worlds and batches over iceoryx2, evaluate the
+//! batches addressed to this process, write the outcomes straight into loaned result samples.
+//!
+//! Idle, it blocks on the `batch-ready` event (with a short timeout to notice a dead
+//! learner); it never spins. A malformed sample gets an error result and a log line naming
+//! the batch, and the loop goes on.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use stepstone_shared::wire::{
+    BatchHeader, Ipc, Links, MAGIC, ResultHeader, ResultKind, SHUTDOWN, ServiceNames, Sizing, VERSION, WireError,
+};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+use crate::evaluate::{Batch, Evaluator};
+use crate::kernel::Kernel;
+
+/// How the process runs.
+#[derive(Clone, Debug)]
+pub struct ServeOptions {
+    pub service: String,
+    /// Pin to this core.
+    pub core: Option<usize>,
+    pub sizing: Sizing,
+    /// Exit when this process is gone (the learner that spawned us).
+    pub parent_pid: Option<u32>,
+    pub kernel: Kernel,
+}
+
+/// Whether process `pid` is alive (not gone, not a zombie).
+pub fn process_alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => {
+            // The state follows the parenthesised command name.
+            let state = stat.rsplit_once(')').and_then(|(_, rest)| rest.trim_start().chars().next());
+            !matches!(state, Some('Z') | Some('X') | None)
+        }
+        Err(_) => false,
+    }
+}
+
+#[allow(clippy::print_stderr)]
+fn log(message: &str) {
+    eprintln!("stepstone-evaluator[{}]: {message}", std::process::id());
+}
+
+/// Serves until told to stop, until the learner is gone, or until SIGINT/SIGTERM.
+pub fn serve(options: &ServeOptions) -> Result<(), String> {
+    if let Some(core) = options.core {
+        let cores = core_affinity::get_core_ids().unwrap_or_default();
+        match cores.iter().find(|c| c.id == core) {
+            Some(&id) if core_affinity::set_for_current(id) => {}
+            _ => log(&format!("could not pin to core {core}; running unpinned")),
+        }
+    }
+    let names = ServiceNames::new(&options.service)?;
+    let config = names.config()?;
+    let node = NodeBuilder::new().config(&config).create::<Ipc>().map_err(|e| format!("node: {e:?}"))?;
+    let links = Links::open(&node, &names, &options.sizing)?;
+    let batches = links.batches.subscriber_builder().create().map_err(|e| format!("batch subscriber: {e:?}"))?;
+    let worlds = links.worlds.subscriber_builder().create().map_err(|e| format!("world subscriber: {e:?}"))?;
+    let results = links
+        .results
+        .publisher_builder()
+        .initial_max_slice_len(options.sizing.max_result_outcomes.max(1))
+        .max_loaned_samples(2)
+        .create()
+        .map_err(|e| format!("result publisher: {e:?}"))?;
+    let wake = links.batch_ready.listener_builder().create().map_err(|e| format!("listener: {e:?}"))?;
+    let notify = links.result_ready.notifier_builder().create().map_err(|e| format!("notifier: {e:?}"))?;
+    let me = std::process::id();
+    // Outcomes are evaluated straight into the loaned result sample.
+    let send = |header: ResultHeader, len: usize, fill: &mut dyn FnMut(&mut [AgentOutcome])| -> Result<(), String> {
+        let mut sample = results.loan_slice_uninit(len).map_err(|e| format!("loan result: {e:?}"))?;
+        *sample.user_header_mut() = header;
+        let mut sample = sample.write_from_fn(|_| AgentOutcome::default());
+        fill(sample.payload_mut());
+        sample.send().map_err(|e| format!("send result: {e:?}"))?;
+        let _ = notify.notify();
+        Ok(())
+    };
+    let hello = ResultHeader {
+        magic: MAGIC,
+        version: VERSION,
+        evaluator: me,
+        kind: ResultKind::Hello as u32,
+        ..Default::default()
+    };
+    send(hello, 0, &mut |_| {})?;
+    let mut evaluators: HashMap<u64, Evaluator> = HashMap::new();
+    let mut learner = options.parent_pid;
+    let mut last_check = Instant::now();
+    let mut last_hello = Instant::now();
+    'serve: loop {
+        if node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        // Block until a batch is announced (or time passes, to watch the learner).
+        let _ = wake.timed_wait(|_| {}, Duration::from_millis(200));
+        while let Ok(Some(_)) = wake.try_wait(|_| {}).map(|n| (n > 0).then_some(())) {}
+        while let Ok(Some(sample)) = worlds.receive() {
+            let h = *sample.user_header();
+            if h.magic != MAGIC || h.version != VERSION {
+                log(&format!("world {}: rejected: wrong magic or version", h.world_id));
+                continue;
+            }
+            let text = String::from_utf8_lossy(sample.payload());
+            match Domain::from_toml(&text) {
+                Ok(domain) => {
+                    evaluators.entry(h.world_id).or_insert_with(|| {
+                        Evaluator::for_seed(&domain, h.seed)
+                            .with_kernel(options.kernel)
+                            .unwrap_or_else(|| Evaluator::for_seed(&domain, h.seed))
+                    });
+                }
+                Err(e) => log(&format!("world {}: rejected: {e}", h.world_id)),
+            }
+            if learner.is_none() && h.learner_pid != 0 {
+                learner = Some(h.learner_pid);
+            }
+        }
+        while let Ok(Some(sample)) = batches.receive() {
+            let h = *sample.user_header();
+            if h.target != me && h.target != 0 {
+                continue;
+            }
+            if h.magic == MAGIC && h.reward_kind == SHUTDOWN {
+                break 'serve;
+            }
+            if learner.is_none() && h.learner_pid != 0 && h.magic == MAGIC {
+                learner = Some(h.learner_pid);
+            }
+            match check(&h, sample.payload(), &evaluators) {
+                Err(error) => {
+                    log(&format!("batch {}: rejected: {error}", h.batch_id));
+                    let header = ResultHeader {
+                        magic: MAGIC,
+                        version: VERSION,
+                        batch_id: h.batch_id,
+                        evaluator: me,
+                        kind: ResultKind::Error as u32,
+                        error: error as u32,
+                        team_count: 0,
+                    };
+                    send(header, 0, &mut |_| {})?;
+                }
+                Ok(kind) => {
+                    let evaluator = evaluators.get_mut(&h.world_id).expect("checked");
+                    let payload = sample.payload();
+                    let weights_len = payload.len() - h.agents_per_team as usize;
+                    let failed: Vec<bool> = payload[weights_len..].iter().map(|&f| f != 0.0).collect();
+                    let header = ResultHeader {
+                        magic: MAGIC,
+                        version: VERSION,
+                        batch_id: h.batch_id,
+                        evaluator: me,
+                        kind: ResultKind::Outcomes as u32,
+                        error: 0,
+                        team_count: h.team_count,
+                    };
+                    let batch = Batch { weights: &payload[..weights_len], failed: &failed, kind };
+                    let agents = h.team_count as usize * h.agents_per_team as usize;
+                    send(header, agents, &mut |out| {
+                        // Checked above; evaluation cannot fail now.
+                        let _ = evaluator.evaluate(&batch, out);
+                    })?;
+                }
+            }
+        }
+        if last_check.elapsed() > Duration::from_millis(250) {
+            last_check = Instant::now();
+            if let Some(pid) = learner {
+                if !process_alive(pid) {
+                    log(&format!("learner {pid} is gone; exiting"));
+                    break;
+                }
+            }
+            node.try_cleanup_dead_nodes();
+        }
+        // A learner that attached after our first hello (hand-started evaluators) learns of us
+        // from a repeated hello while we have seen no learner.
+        if learner.is_none() && last_hello.elapsed() > Duration::from_millis(500) {
+            last_hello = Instant::now();
+            send(hello, 0, &mut |_| {})?;
+        }
+    }
+    let bye = ResultHeader { kind: ResultKind::Bye as u32, ..hello };
+    let _ = send(bye, 0, &mut |_| {});
+    Ok(())
+}
+
+/// Checks a batch sample against its header and the known worlds.
+fn check(h: &BatchHeader, payload: &[f32], evaluators: &HashMap<u64, Evaluator>) -> Result<RewardKind, WireError> {
+    if h.magic != MAGIC {
+        return Err(WireError::BadMagic);
+    }
+    if h.version != VERSION {
+        return Err(WireError::BadVersion);
+    }
+    let kind = RewardKind::from_code(h.reward_kind).ok_or(WireError::BadKind)?;
+    let evaluator = evaluators.get(&h.world_id).ok_or(WireError::UnknownWorld)?;
+    let domain = evaluator.domain();
+    if h.agents_per_team as usize != domain.n_rovers() || h.weights_per_agent as usize != domain.n_weights() {
+        return Err(WireError::WrongShape);
+    }
+    let expected =
+        h.team_count as u64 * h.agents_per_team as u64 * h.weights_per_agent as u64 + h.agents_per_team as u64;
+    if payload.len() as u64 != expected {
+        return Err(WireError::BadSize);
+    }
+    if payload.iter().any(|w| !w.is_finite()) {
+        return Err(WireError::NonFinite);
+    }
+    Ok(kind)
+}

@@ -1,0 +1,738 @@
+//! Evaluation in evaluator processes over iceoryx2 shared memory: the multi-process
+//! [`Backend`].
+//!
+//! Trial threads loan batch samples from one thread-safe publisher and copy their team block
+//! into shared memory, name a target evaluator (the least loaded), and wait on a condition
+//! variable. A dispatcher thread blocks on the `result-ready` event, hands each result to its
+//! trial, and every 100 ms checks that the evaluators are alive. The batches of an evaluator
+//! that died are marked lost and their trials send them again to another evaluator (or to
+//! the one respawned in its place), so a run finishes with the same results as an
+//! undisturbed one: evaluation is a pure function of (world, weights, failures, kind).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, anyhow, bail};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use stepstone_evaluator::server::process_alive;
+use stepstone_evaluator::{Kernel, Trajectory, World};
+use stepstone_shared::wire::{
+    BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, ResultHeader, ResultKind, SHUTDOWN, ServiceNames, Sizing, VERSION,
+    WireError, WorldHeader,
+};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+use crate::eval::{Backend, Session};
+
+/// How to run the evaluator processes.
+#[derive(Clone, Debug)]
+pub struct PoolOptions {
+    /// Evaluator processes to spawn (0: only attach ones started by hand).
+    pub processes: usize,
+    /// Pin each process to a core.
+    pub pin: bool,
+    /// The service name; a fresh one per run when `None`.
+    pub service: Option<String>,
+    /// Respawn an evaluator that died.
+    pub respawn: bool,
+    pub kernel: Kernel,
+    /// The `stepstone-evaluator` executable; found next to this one when `None`.
+    pub executable: Option<PathBuf>,
+    pub sizing: Sizing,
+    /// How long a batch may wait for any evaluator to attach.
+    pub attach_timeout: Duration,
+}
+
+impl PoolOptions {
+    pub fn new(processes: usize) -> PoolOptions {
+        PoolOptions {
+            processes,
+            pin: true,
+            service: None,
+            respawn: true,
+            kernel: Kernel::best(),
+            executable: None,
+            sizing: DEFAULT_SIZING,
+            attach_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// Time spent in the transport, for the bench.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TransportStats {
+    pub batches: u64,
+    /// Nanoseconds trial threads spent loaning, writing and sending batch samples.
+    pub send_ns: u64,
+    /// Nanoseconds trial threads spent copying results out.
+    pub receive_ns: u64,
+}
+
+#[derive(Debug)]
+enum Pending {
+    Waiting { target: u32 },
+    Done(Vec<AgentOutcome>),
+    Lost,
+    Failed(WireError),
+}
+
+#[derive(Debug, Default)]
+struct State {
+    /// Attached evaluators by process id, with their batches in flight.
+    evaluators: BTreeMap<u32, usize>,
+    pending: HashMap<u64, Pending>,
+    in_flight: usize,
+    children: Vec<(Child, Option<usize>)>,
+    shutting_down: bool,
+    dispatcher_error: Option<String>,
+}
+
+struct Shared {
+    node: Node<Ipc>,
+    _links: Links,
+    batches: Publisher<Ipc, [f32], BatchHeader>,
+    worlds: Publisher<Ipc, [u8], WorldHeader>,
+    wake: Notifier<Ipc>,
+    state: Mutex<State>,
+    changed: Condvar,
+    options: PoolOptions,
+    names: ServiceNames,
+    next_batch: AtomicU64,
+    next_world: AtomicU64,
+    send_ns: AtomicU64,
+    receive_ns: AtomicU64,
+    sent: AtomicU64,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// A pool of evaluator processes serving one run.
+pub struct ProcessPool {
+    /// Dropped by hand in `Drop`, before the run's leftover files are removed.
+    shared: std::mem::ManuallyDrop<Arc<Shared>>,
+    dispatcher: Option<JoinHandle<()>>,
+}
+
+/// Removes the files of a run once nothing of it is open any more.
+struct Cleanup(String);
+
+impl Drop for Cleanup {
+    fn drop(&mut self) {
+        for path in files_of(&self.0) {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+}
+
+/// A fresh service name for this run: the process id and a time-derived nonce.
+pub fn fresh_service_name() -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+    format!("run-{}-{:08x}", std::process::id(), nanos)
+}
+
+/// Removes shared-memory and iceoryx2 files left by stepstone runs whose learner is dead
+/// (their names start `stepstone_run-<pid>-`). Returns how many were removed.
+pub fn clean_stale_files() -> usize {
+    let mut removed = 0;
+    let dead = |name: &str| -> bool {
+        let Some(rest) = name.strip_prefix("stepstone_run-") else { return false };
+        let pid: Option<u32> = rest.split('-').next().and_then(|p| p.parse().ok());
+        pid.is_some_and(|pid| !process_alive(pid))
+    };
+    fn walk(dir: &Path, dead: &dyn Fn(&str) -> bool, removed: &mut usize) {
+        let Ok(entries) = std::fs::read_dir(dir) else { return };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            let name = entry.file_name().to_string_lossy().to_string();
+            if path.is_dir() {
+                walk(&path, dead, removed);
+            } else if dead(&name) && std::fs::remove_file(&path).is_ok() {
+                *removed += 1;
+            }
+        }
+    }
+    for dir in ["/dev/shm", "/tmp/iceoryx2"] {
+        walk(Path::new(dir), &dead, &mut removed);
+    }
+    removed
+}
+
+/// Files of one run's prefix that still exist.
+pub fn files_of(service: &str) -> Vec<PathBuf> {
+    let prefix = format!("stepstone_{service}_");
+    let mut found = Vec::new();
+    fn walk(dir: &Path, prefix: &str, found: &mut Vec<PathBuf>) {
+        let Ok(entries) = std::fs::read_dir(dir) else { return };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                walk(&path, prefix, found);
+            } else if entry.file_name().to_string_lossy().starts_with(prefix) {
+                found.push(path);
+            }
+        }
+    }
+    for dir in ["/dev/shm", "/tmp/iceoryx2"] {
+        walk(Path::new(dir), &prefix, &mut found);
+    }
+    found
+}
+
+/// Free bytes in `/dev/shm`.
+fn shm_free_bytes() -> Option<u64> {
+    let path = std::ffi::CString::new("/dev/shm").ok()?;
+    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `path` is a valid C string and `stat` a valid out-pointer.
+    let rc = unsafe { libc::statvfs(path.as_ptr(), &mut stat) };
+    (rc == 0).then(|| stat.f_bavail as u64 * stat.f_frsize as u64)
+}
+
+fn evaluator_executable(options: &PoolOptions) -> anyhow::Result<PathBuf> {
+    if let Some(path) = &options.executable {
+        return Ok(path.clone());
+    }
+    if let Ok(path) = std::env::var("STEPSTONE_EVALUATOR") {
+        return Ok(PathBuf::from(path));
+    }
+    let exe = std::env::current_exe().context("cannot find this executable")?;
+    let dir = exe.parent().map(Path::to_path_buf).unwrap_or_default();
+    for candidate in [dir.join("stepstone-evaluator"), dir.join("../stepstone-evaluator")] {
+        if candidate.exists() {
+            return Ok(candidate);
+        }
+    }
+    bail!(
+        "cannot find the stepstone-evaluator executable next to {} (build it, or set STEPSTONE_EVALUATOR)",
+        exe.display()
+    )
+}
+
+fn spawn(shared_options: &PoolOptions, names: &ServiceNames, core: Option<usize>) -> anyhow::Result<Child> {
+    let exe = evaluator_executable(shared_options)?;
+    let s = &shared_options.sizing;
+    let mut cmd = Command::new(&exe);
+    cmd.arg("--service")
+        .arg(&names.base)
+        .arg("--parent")
+        .arg(std::process::id().to_string())
+        .arg("--kernel")
+        .arg(shared_options.kernel.name())
+        .arg("--max-evaluators")
+        .arg(s.max_evaluators.to_string())
+        .arg("--max-batch-floats")
+        .arg(s.max_batch_floats.to_string())
+        .arg("--max-result-outcomes")
+        .arg(s.max_result_outcomes.to_string())
+        .stdin(Stdio::null());
+    if let Some(core) = core {
+        cmd.arg("--core").arg(core.to_string());
+    }
+    cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))
+}
+
+impl ProcessPool {
+    /// Checks shared memory, cleans stale files, opens the services and spawns the evaluators.
+    pub fn start(options: PoolOptions) -> anyhow::Result<ProcessPool> {
+        let names =
+            ServiceNames::new(&options.service.clone().unwrap_or_else(fresh_service_name)).map_err(|e| anyhow!(e))?;
+        clean_stale_files();
+        let need = options.sizing.total_bytes();
+        if let Some(free) = shm_free_bytes() {
+            if free < need {
+                bail!(
+                    "out of shared memory: the evaluator services need up to {} MiB in /dev/shm but only {} MiB are free; enlarge /dev/shm or lower the batch size",
+                    need >> 20,
+                    free >> 20
+                );
+            }
+        }
+        if options.processes > options.sizing.max_evaluators {
+            bail!("--workers: at most {} evaluator processes", options.sizing.max_evaluators);
+        }
+        let config = names.config().map_err(|e| anyhow!(e))?;
+        let node = NodeBuilder::new().config(&config).create::<Ipc>().map_err(|e| anyhow!("iceoryx2 node: {e:?}"))?;
+        let links = Links::open(&node, &names, &options.sizing).map_err(|e| anyhow!(e))?;
+        let batches = links
+            .batches
+            .publisher_builder()
+            .initial_max_slice_len(options.sizing.max_batch_floats)
+            .max_loaned_samples(options.sizing.queue)
+            .create()
+            .map_err(|e| anyhow!("batch publisher: {e:?}"))?;
+        let worlds = links
+            .worlds
+            .publisher_builder()
+            .initial_max_slice_len(65_536)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| anyhow!("world publisher: {e:?}"))?;
+        let wake = links.batch_ready.notifier_builder().create().map_err(|e| anyhow!("notifier: {e:?}"))?;
+        let results: Subscriber<Ipc, [AgentOutcome], ResultHeader> =
+            links.results.subscriber_builder().create().map_err(|e| anyhow!("result subscriber: {e:?}"))?;
+        let listener = links.result_ready.listener_builder().create().map_err(|e| anyhow!("listener: {e:?}"))?;
+        let cores = core_ids();
+        let mut children = Vec::new();
+        for k in 0..options.processes {
+            let core = options.pin.then(|| cores.get(k % cores.len().max(1)).copied()).flatten();
+            children.push((spawn(&options, &names, core)?, core));
+        }
+        let shared = Arc::new(Shared {
+            node,
+            _links: links,
+            batches,
+            worlds,
+            wake,
+            state: Mutex::new(State { children, ..State::default() }),
+            changed: Condvar::new(),
+            options,
+            names,
+            next_batch: AtomicU64::new(1),
+            next_world: AtomicU64::new(1),
+            send_ns: AtomicU64::new(0),
+            receive_ns: AtomicU64::new(0),
+            sent: AtomicU64::new(0),
+        });
+        let for_thread = Arc::clone(&shared);
+        let dispatcher = std::thread::Builder::new()
+            .name("stepstone-dispatch".into())
+            .spawn(move || dispatch(&for_thread, &results, &listener))
+            .context("cannot start the dispatcher thread")?;
+        Ok(ProcessPool { shared: std::mem::ManuallyDrop::new(shared), dispatcher: Some(dispatcher) })
+    }
+
+    /// The run's service name (for `stepstone-evaluator --service NAME`).
+    pub fn service(&self) -> &str {
+        &self.shared.names.base
+    }
+
+    /// Process ids of the attached evaluators.
+    pub fn evaluators(&self) -> Vec<u32> {
+        self.shared.lock().evaluators.keys().copied().collect()
+    }
+
+    /// Waits until `n` evaluators have attached, up to `timeout`.
+    pub fn wait_for_evaluators(&self, n: usize, timeout: Duration) -> anyhow::Result<()> {
+        let deadline = Instant::now() + timeout;
+        let mut state = self.shared.lock();
+        while state.evaluators.len() < n {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                bail!("only {} of {n} evaluator processes attached within {timeout:?}", state.evaluators.len());
+            }
+            state = self
+                .shared
+                .changed
+                .wait_timeout(state, left.min(Duration::from_millis(100)))
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+        Ok(())
+    }
+
+    pub fn stats(&self) -> TransportStats {
+        TransportStats {
+            batches: self.shared.sent.load(Ordering::Relaxed),
+            send_ns: self.shared.send_ns.load(Ordering::Relaxed),
+            receive_ns: self.shared.receive_ns.load(Ordering::Relaxed),
+        }
+    }
+}
+
+/// Core numbers to pin evaluators to, one per available CPU.
+fn core_ids() -> Vec<usize> {
+    (0..std::thread::available_parallelism().map_or(1, |n| n.get())).collect()
+}
+
+impl Drop for ProcessPool {
+    fn drop(&mut self) {
+        self.shared.lock().shutting_down = true;
+        self.shared.changed.notify_all();
+        // Tell every evaluator to leave, then make sure the ones we spawned did.
+        if let Ok(mut sample) = self.shared.batches.loan_slice_uninit(0) {
+            *sample.user_header_mut() =
+                BatchHeader { magic: MAGIC, version: VERSION, reward_kind: SHUTDOWN, ..Default::default() };
+            let _ = sample.write_from_fn(|_| 0.0).send();
+            let _ = self.shared.wake.notify();
+        }
+        if let Some(handle) = self.dispatcher.take() {
+            let _ = handle.join();
+        }
+        let _cleanup = Cleanup(self.shared.names.base.clone());
+        let mut state = self.shared.lock();
+        let deadline = Instant::now() + Duration::from_secs(3);
+        for (child, _) in &mut state.children {
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = child.try_wait() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if let Ok(None) = child.try_wait() {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+        drop(state);
+        // Drop the node and its ports (the dispatcher's handle is gone) before `_cleanup` removes
+        // what iceoryx2 leaves behind (the node's global management segment).
+        // SAFETY: `self.shared` is not used after this line; `drop` runs once.
+        unsafe { std::mem::ManuallyDrop::drop(&mut self.shared) };
+    }
+}
+
+/// The dispatcher: results to their trials, evaluator liveness, respawns.
+fn dispatch(
+    shared: &Shared,
+    results: &Subscriber<Ipc, [AgentOutcome], ResultHeader>,
+    listener: &iceoryx2::port::listener::Listener<Ipc>,
+) {
+    let mut last_check = Instant::now();
+    loop {
+        if shared.lock().shutting_down {
+            return;
+        }
+        let _ = listener.timed_wait(|_| {}, Duration::from_millis(20));
+        let _ = listener.try_wait(|_| {});
+        loop {
+            let sample = match results.receive() {
+                Ok(Some(sample)) => sample,
+                Ok(None) => break,
+                Err(e) => {
+                    shared.lock().dispatcher_error = Some(format!("receiving results: {e:?}"));
+                    shared.changed.notify_all();
+                    return;
+                }
+            };
+            let h = *sample.user_header();
+            if h.magic != MAGIC || h.version != VERSION {
+                continue;
+            }
+            let mut state = shared.lock();
+            match ResultKind::from_code(h.kind) {
+                Some(ResultKind::Hello) => {
+                    state.evaluators.entry(h.evaluator).or_insert(0);
+                }
+                Some(ResultKind::Bye) => lose_evaluator(&mut state, h.evaluator),
+                Some(kind @ (ResultKind::Outcomes | ResultKind::Error)) => {
+                    if let Some(Pending::Waiting { target }) = state.pending.get(&h.batch_id) {
+                        let target = *target;
+                        let done = if kind == ResultKind::Outcomes {
+                            Pending::Done(sample.payload().to_vec())
+                        } else {
+                            Pending::Failed(WireError::from_code(h.error))
+                        };
+                        state.pending.insert(h.batch_id, done);
+                        state.in_flight = state.in_flight.saturating_sub(1);
+                        if let Some(load) = state.evaluators.get_mut(&target) {
+                            *load = load.saturating_sub(1);
+                        }
+                    }
+                }
+                None => {}
+            }
+            drop(state);
+            shared.changed.notify_all();
+        }
+        if last_check.elapsed() >= Duration::from_millis(100) {
+            last_check = Instant::now();
+            check_liveness(shared);
+        }
+    }
+}
+
+/// Marks an evaluator's batches lost and forgets it.
+fn lose_evaluator(state: &mut State, pid: u32) {
+    if state.evaluators.remove(&pid).is_none() {
+        return;
+    }
+    let mut lost = 0;
+    for pending in state.pending.values_mut() {
+        if matches!(pending, Pending::Waiting { target } if *target == pid) {
+            *pending = Pending::Lost;
+            lost += 1;
+        }
+    }
+    state.in_flight = state.in_flight.saturating_sub(lost);
+}
+
+#[allow(clippy::print_stderr)]
+fn check_liveness(shared: &Shared) {
+    let mut state = shared.lock();
+    let mut respawn = Vec::new();
+    for (child, core) in &mut state.children {
+        if let Ok(Some(status)) = child.try_wait() {
+            respawn.push((child.id(), *core, status));
+        }
+    }
+    let dead: Vec<u32> = state.evaluators.keys().copied().filter(|&pid| !process_alive(pid)).collect();
+    let mut changed = !dead.is_empty();
+    for pid in dead {
+        eprintln!("stepstone: evaluator {pid} died; its batches go to the others");
+        lose_evaluator(&mut state, pid);
+    }
+    for (pid, core, status) in respawn {
+        lose_evaluator(&mut state, pid);
+        state.children.retain(|(c, _)| c.id() != pid);
+        changed = true;
+        if shared.options.respawn && !state.shutting_down {
+            eprintln!("stepstone: evaluator {pid} exited ({status}); starting another");
+            match spawn(&shared.options, &shared.names, core) {
+                Ok(child) => state.children.push((child, core)),
+                Err(e) => eprintln!("stepstone: cannot respawn an evaluator: {e:#}"),
+            }
+        }
+    }
+    drop(state);
+    if changed {
+        shared.node.try_cleanup_dead_nodes();
+        shared.changed.notify_all();
+    }
+}
+
+impl Backend for ProcessPool {
+    fn open(&self, domain: &Domain, world_seed: u64) -> anyhow::Result<Box<dyn Session>> {
+        let world_id = self.shared.next_world.fetch_add(1, Ordering::Relaxed);
+        let session = PoolSession {
+            shared: Arc::clone(&*self.shared),
+            domain: domain.clone(),
+            world: World::generate(domain, world_seed),
+            world_id,
+            seed: world_seed,
+        };
+        session.publish_world()?;
+        Ok(Box::new(session))
+    }
+
+    fn name(&self) -> String {
+        format!(
+            "{} evaluator processes over iceoryx2 (service {})",
+            self.shared.options.processes, self.shared.names.base
+        )
+    }
+}
+
+struct PoolSession {
+    shared: Arc<Shared>,
+    domain: Domain,
+    world: World,
+    world_id: u64,
+    seed: u64,
+}
+
+impl PoolSession {
+    fn publish_world(&self) -> anyhow::Result<()> {
+        let text = self.domain.to_toml();
+        let mut sample =
+            self.shared.worlds.loan_slice_uninit(text.len()).map_err(|e| anyhow!("loan world sample: {e:?}"))?;
+        *sample.user_header_mut() = WorldHeader {
+            magic: MAGIC,
+            version: VERSION,
+            world_id: self.world_id,
+            seed: self.seed,
+            learner_pid: std::process::id(),
+            reserved: 0,
+        };
+        sample.write_from_slice(text.as_bytes()).send().map_err(|e| anyhow!("send world: {e:?}"))?;
+        Ok(())
+    }
+
+    /// Sends one part and returns its batch id.
+    fn submit(
+        &self,
+        weights: &[f32],
+        failed: &[bool],
+        kind: RewardKind,
+        team_start: usize,
+        teams: usize,
+    ) -> anyhow::Result<u64> {
+        let shared = &self.shared;
+        let target = {
+            let deadline = Instant::now() + shared.options.attach_timeout;
+            let mut state = shared.lock();
+            loop {
+                if let Some(e) = &state.dispatcher_error {
+                    bail!("evaluator transport failed: {e}");
+                }
+                if state.shutting_down {
+                    bail!("the evaluator pool is shutting down");
+                }
+                let least = state.evaluators.iter().min_by_key(|(_, load)| **load).map(|(pid, _)| *pid);
+                if let (Some(pid), true) = (least, state.in_flight + 1 < shared.options.sizing.queue) {
+                    break pid;
+                }
+                if Instant::now() >= deadline {
+                    bail!(
+                        "no evaluator process attached to service {} within {:?}",
+                        shared.names.base,
+                        shared.options.attach_timeout
+                    );
+                }
+                state =
+                    shared.changed.wait_timeout(state, Duration::from_millis(50)).unwrap_or_else(|e| e.into_inner()).0;
+            }
+        };
+        let start = Instant::now();
+        let id = shared.next_batch.fetch_add(1, Ordering::Relaxed);
+        {
+            let mut state = shared.lock();
+            state.pending.insert(id, Pending::Waiting { target });
+            state.in_flight += 1;
+            *state.evaluators.entry(target).or_insert(0) += 1;
+        }
+        let n = self.domain.n_rovers();
+        let mut sample =
+            shared.batches.loan_slice_uninit(weights.len() + n).map_err(|e| anyhow!("loan batch sample: {e:?}"))?;
+        *sample.user_header_mut() = BatchHeader {
+            magic: MAGIC,
+            version: VERSION,
+            batch_id: id,
+            world_id: self.world_id,
+            target,
+            learner_pid: std::process::id(),
+            team_start: team_start as u32,
+            team_count: teams as u32,
+            agents_per_team: n as u32,
+            weights_per_agent: self.domain.n_weights() as u32,
+            reward_kind: kind.code(),
+            reserved: 0,
+        };
+        // The team block goes straight into the loaned shared-memory sample.
+        let payload = sample.payload_mut();
+        for (slot, &w) in
+            payload.iter_mut().zip(weights.iter().chain(failed.iter().map(|&f| if f { &1.0f32 } else { &0.0f32 })))
+        {
+            slot.write(w);
+        }
+        // SAFETY: every element was written in the loop above (weights, then one flag per rover).
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(|e| anyhow!("send batch: {e:?}"))?;
+        let _ = shared.wake.notify();
+        shared.send_ns.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        shared.sent.fetch_add(1, Ordering::Relaxed);
+        Ok(id)
+    }
+}
+
+impl Session for PoolSession {
+    fn evaluate(
+        &mut self,
+        weights: &[f32],
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        let n = self.domain.n_rovers();
+        let team_len = n * self.domain.n_weights();
+        if weights.len() % team_len != 0 || out.len() != weights.len() / team_len * n || failed.len() != n {
+            bail!("batch shape does not match the domain");
+        }
+        if let Some(k) = weights.iter().position(|w| !w.is_finite()) {
+            bail!("weights: number {k} is not finite");
+        }
+        let teams = weights.len() / team_len;
+        // Parts no bigger than a sample, aligned to the kernel's lane groups.
+        let lanes = stepstone_evaluator::kernel::LANES;
+        let per_part = ((self.shared.options.sizing.max_batch_floats - n) / team_len / lanes * lanes).max(1);
+        let parts: Vec<(usize, usize)> = (0..teams).step_by(per_part).map(|s| (s, per_part.min(teams - s))).collect();
+        let mut ids: Vec<u64> = Vec::with_capacity(parts.len());
+        for &(start, count) in &parts {
+            ids.push(self.submit(
+                &weights[start * team_len..(start + count) * team_len],
+                failed,
+                kind,
+                start,
+                count,
+            )?);
+        }
+        let mut remaining = parts.len();
+        let mut done = vec![false; parts.len()];
+        while remaining > 0 {
+            let mut resend = Vec::new();
+            {
+                let shared = &self.shared;
+                let mut state = shared.lock();
+                for (k, id) in ids.iter().enumerate() {
+                    if done[k] {
+                        continue;
+                    }
+                    match state.pending.get(id) {
+                        Some(Pending::Done(_)) => {
+                            let start = Instant::now();
+                            if let Some(Pending::Done(outcomes)) = state.pending.remove(id) {
+                                let (first, count) = parts[k];
+                                if outcomes.len() != count * n {
+                                    bail!(
+                                        "an evaluator answered batch {id} with {} outcomes for {} agents",
+                                        outcomes.len(),
+                                        count * n
+                                    );
+                                }
+                                out[first * n..(first + count) * n].copy_from_slice(&outcomes);
+                            }
+                            shared.receive_ns.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                            done[k] = true;
+                            remaining -= 1;
+                        }
+                        Some(Pending::Failed(e)) => {
+                            let e = *e;
+                            state.pending.remove(id);
+                            if e == WireError::UnknownWorld {
+                                // An evaluator that attached after the world was sent: send it again.
+                                resend.push(k);
+                            } else {
+                                bail!("evaluator rejected batch {id}: {e}");
+                            }
+                        }
+                        Some(Pending::Lost) => {
+                            state.pending.remove(id);
+                            resend.push(k);
+                        }
+                        Some(Pending::Waiting { .. }) | None => {}
+                    }
+                }
+                if let Some(e) = &state.dispatcher_error {
+                    bail!("evaluator transport failed: {e}");
+                }
+                if resend.is_empty() && remaining > 0 {
+                    let _ = shared
+                        .changed
+                        .wait_timeout(state, Duration::from_millis(100))
+                        .unwrap_or_else(|e| e.into_inner());
+                }
+            }
+            if !resend.is_empty() {
+                self.publish_world()?;
+            }
+            for k in resend {
+                let (start, count) = parts[k];
+                ids[k] =
+                    self.submit(&weights[start * team_len..(start + count) * team_len], failed, kind, start, count)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn world(&self) -> &World {
+        &self.world
+    }
+
+    fn rollout(&mut self, team: &[f32], failed: &[bool]) -> anyhow::Result<Trajectory> {
+        // Paths are drawn once per run: computed here, not worth a protocol message.
+        let mut e = stepstone_evaluator::Evaluator::new(&self.domain, self.world.clone());
+        let mut out = vec![AgentOutcome::default(); self.domain.n_rovers()];
+        e.evaluate(&stepstone_evaluator::Batch { weights: team, failed, kind: RewardKind::G }, &mut out)?;
+        Ok(e.trajectory().clone())
+    }
+}

@@ -1,0 +1,326 @@
+//! Multi-process evaluation over iceoryx2: determinism, faults and malformed input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use stepstone::ipc::{PoolOptions, ProcessPool, files_of};
+use stepstone_evaluator::server::process_alive;
+use stepstone_shared::wire::{
+    BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, ResultHeader, ResultKind, ServiceNames, Sizing, VERSION, WireError,
+    WorldHeader,
+};
+use stepstone_shared::{AgentOutcome, Domain};
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("stepstone-ipc-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn evaluator_exe() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap();
+    [dir.join("stepstone-evaluator"), dir.join("../stepstone-evaluator")]
+        .into_iter()
+        .find(|p| p.exists())
+        .expect("stepstone-evaluator is built by `cargo test --workspace`")
+}
+
+fn stepstone() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_stepstone"));
+    cmd.env("STEPSTONE_EVALUATOR", evaluator_exe());
+    cmd
+}
+
+/// A small experiment that runs a few seconds.
+fn experiment(dir: &Path, generations: u32, trials: u32) -> PathBuf {
+    let path = dir.join("exp.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "name = \"ipc\"\ntrials = {trials}\nseed = 21\nrewards = [\"G\", \"Dpp\"]\n[rover.learner]\ngenerations = {generations}\npool_size = 6\n[rover.domain]\nrovers = [6]\npois = 6\ncoupling = 2"
+        ),
+    )
+    .unwrap();
+    path
+}
+
+fn run_ok(args: &[&str]) {
+    let out = stepstone().args(args).output().unwrap();
+    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+fn read(dir: &Path, file: &str) -> String {
+    std::fs::read_to_string(dir.join(file)).unwrap()
+}
+
+/// The process ids of the evaluator children of `parent`.
+fn evaluator_children(parent: u32) -> Vec<u32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { continue };
+        let Some((head, rest)) = stat.rsplit_once(')') else { continue };
+        let ppid: u32 = rest.split_whitespace().nth(1).and_then(|p| p.parse().ok()).unwrap_or(0);
+        if ppid == parent && head.contains("stepstone-eval") && process_alive(pid) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !ok() {
+        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn same_seed_same_curves_in_process_and_with_one_and_two_evaluator_processes() {
+    let dir = temp("determinism");
+    let exp = experiment(&dir, 40, 3);
+    let exp = exp.to_str().unwrap();
+    let runs = [
+        ("inproc", vec!["--in-process", "--workers", "1"]),
+        ("one", vec!["--workers", "1"]),
+        ("two", vec!["--workers", "2"]),
+    ];
+    for (name, extra) in &runs {
+        let out = dir.join(name);
+        let mut args = vec!["run", exp, "--out", out.to_str().unwrap(), "--no-plots"];
+        args.extend(extra.iter().copied());
+        run_ok(&args);
+    }
+    let reference = read(&dir.join("inproc"), "curves.csv");
+    assert_eq!(read(&dir.join("one"), "curves.csv"), reference);
+    assert_eq!(read(&dir.join("two"), "curves.csv"), reference);
+    assert!(read(&dir.join("two"), "README.md").contains("2 evaluator processes"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn an_evaluator_killed_mid_run_loses_nothing() {
+    let dir = temp("kill-evaluator");
+    let exp = experiment(&dir, 400, 4);
+    let exp = exp.to_str().unwrap();
+    let quiet = dir.join("quiet");
+    run_ok(&["run", exp, "--out", quiet.to_str().unwrap(), "--no-plots", "--in-process"]);
+    let noisy = dir.join("noisy");
+    let mut child = stepstone()
+        .args(["run", exp, "--out", noisy.to_str().unwrap(), "--no-plots", "--workers", "2"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let learner = child.id();
+    wait_for("two evaluators", Duration::from_secs(20), || evaluator_children(learner).len() == 2);
+    std::thread::sleep(Duration::from_millis(600));
+    let victim = evaluator_children(learner)[0];
+    // SAFETY: sending a signal to a process id has no memory-safety preconditions.
+    unsafe { libc::kill(victim as i32, libc::SIGKILL) };
+    let killed_at = Instant::now();
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("evaluator {victim}")), "the learner did not notice: {stderr}");
+    assert!(killed_at.elapsed() < Duration::from_secs(60));
+    assert_eq!(read(&noisy, "curves.csv"), read(&quiet, "curves.csv"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_killed_learner_takes_its_evaluators_and_its_files_are_cleaned_at_the_next_start() {
+    use std::io::BufRead;
+    let dir = temp("kill-learner");
+    let exp = experiment(&dir, 100_000, 4);
+    let mut child = stepstone()
+        .args([
+            "run",
+            exp.to_str().unwrap(),
+            "--out",
+            dir.join("out").to_str().unwrap(),
+            "--no-plots",
+            "--workers",
+            "2",
+        ])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let learner = child.id();
+    // The learner logs its fresh service name.
+    let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+    let service = loop {
+        let line = lines.next().expect("the learner logs its service").unwrap();
+        if let Some((_, name)) = line.split_once("on service ") {
+            break name.trim().to_string();
+        }
+    };
+    std::thread::spawn(move || for _ in lines {});
+    wait_for("two evaluators", Duration::from_secs(20), || evaluator_children(learner).len() == 2);
+    let evaluators = evaluator_children(learner);
+    std::thread::sleep(Duration::from_millis(300));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
+    // What the killed learner held is still there, until the next start cleans it.
+    assert!(!files_of(&service).is_empty(), "expected the killed learner's files to be left");
+    run_ok(&[
+        "run",
+        exp.to_str().unwrap(),
+        "--out",
+        dir.join("next").to_str().unwrap(),
+        "--no-plots",
+        "--workers",
+        "1",
+        "--generations",
+        "2",
+        "--trials",
+        "1",
+    ]);
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Removes a service's files when dropped (declare it first: it is dropped last).
+struct CleanFiles(String);
+
+impl Drop for CleanFiles {
+    fn drop(&mut self) {
+        for path in files_of(&self.0) {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+}
+
+struct RawLearner {
+    _node: Node<Ipc>,
+    links: Links,
+    evaluator: Child,
+}
+
+impl Drop for RawLearner {
+    fn drop(&mut self) {
+        let _ = self.evaluator.kill();
+        let _ = self.evaluator.wait();
+        let _ = &self.links;
+    }
+}
+
+#[test]
+fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
+    let service = format!("raw-{}", std::process::id());
+    let _clean = CleanFiles(service.clone());
+    let names = ServiceNames::new(&service).unwrap();
+    let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
+    let links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
+    let evaluator = Command::new(evaluator_exe())
+        .args(["--service", &service, "--parent", &std::process::id().to_string()])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let raw = RawLearner { _node: node, links, evaluator };
+    let batches = raw.links.batches.publisher_builder().initial_max_slice_len(1 << 16).create().unwrap();
+    let worlds = raw.links.worlds.publisher_builder().initial_max_slice_len(1 << 16).create().unwrap();
+    let results = raw.links.results.subscriber_builder().create().unwrap();
+    let wake = raw.links.batch_ready.notifier_builder().create().unwrap();
+    // Wait for its hello.
+    let pid = raw.evaluator.id();
+    let mut hello = false;
+    let start = Instant::now();
+    while !hello && start.elapsed() < Duration::from_secs(10) {
+        while let Ok(Some(s)) = results.receive() {
+            hello |= s.user_header().kind == ResultKind::Hello as u32 && s.user_header().evaluator == pid;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(hello, "no hello from the evaluator");
+    let domain = Domain::from_toml("coupling = 2\nrovers = [3]\npois = 4\nhidden = 2").unwrap();
+    let text = domain.to_toml();
+    let world = worlds.loan_slice_uninit(text.len()).unwrap();
+    let mut world = world.write_from_slice(text.as_bytes());
+    *world.user_header_mut() = WorldHeader {
+        magic: MAGIC,
+        version: VERSION,
+        world_id: 9,
+        seed: 5,
+        learner_pid: std::process::id(),
+        reserved: 0,
+    };
+    world.send().unwrap();
+    let good = BatchHeader {
+        magic: MAGIC,
+        version: VERSION,
+        batch_id: 0,
+        world_id: 9,
+        target: pid,
+        learner_pid: std::process::id(),
+        team_start: 0,
+        team_count: 2,
+        agents_per_team: 3,
+        weights_per_agent: domain.n_weights() as u32,
+        reward_kind: 2,
+        reserved: 0,
+    };
+    let len = 2 * 3 * domain.n_weights() + 3;
+    let send = |header: BatchHeader, payload: Vec<f32>| {
+        let sample = batches.loan_slice_uninit(payload.len()).unwrap();
+        let mut sample = sample.write_from_slice(&payload);
+        *sample.user_header_mut() = header;
+        sample.send().unwrap();
+        wake.notify().unwrap();
+    };
+    let answer = |batch_id: u64| -> (ResultHeader, Vec<AgentOutcome>) {
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(10) {
+            while let Ok(Some(s)) = results.receive() {
+                if s.user_header().batch_id == batch_id && s.user_header().kind != ResultKind::Hello as u32 {
+                    return (*s.user_header(), s.payload().to_vec());
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        panic!("no answer to batch {batch_id}");
+    };
+    let cases: Vec<(BatchHeader, Vec<f32>, WireError)> = vec![
+        (BatchHeader { magic: 0xDEAD, batch_id: 1, ..good }, vec![0.5; len], WireError::BadMagic),
+        (BatchHeader { version: 99, batch_id: 2, ..good }, vec![0.5; len], WireError::BadVersion),
+        (BatchHeader { batch_id: 3, ..good }, vec![0.5; len - 1], WireError::BadSize),
+        (
+            BatchHeader { batch_id: 4, ..good },
+            {
+                let mut v = vec![0.5; len];
+                v[7] = f32::NAN;
+                v
+            },
+            WireError::NonFinite,
+        ),
+        (BatchHeader { batch_id: 5, world_id: 77, ..good }, vec![0.5; len], WireError::UnknownWorld),
+        (BatchHeader { batch_id: 6, reward_kind: 42, ..good }, vec![0.5; len], WireError::BadKind),
+        (BatchHeader { batch_id: 7, agents_per_team: 4, ..good }, vec![0.5; len], WireError::WrongShape),
+    ];
+    for (header, payload, expected) in cases {
+        send(header, payload);
+        let (h, _) = answer(header.batch_id);
+        assert_eq!(h.kind, ResultKind::Error as u32, "batch {}", header.batch_id);
+        assert_eq!(WireError::from_code(h.error), expected, "batch {}", header.batch_id);
+    }
+    // Still serving: a good batch is evaluated.
+    send(BatchHeader { batch_id: 8, ..good }, vec![0.25; len]);
+    let (h, outcomes) = answer(8);
+    assert_eq!(h.kind, ResultKind::Outcomes as u32);
+    assert_eq!(outcomes.len(), 6);
+    assert!(outcomes.iter().all(|o| o.g_calls >= 3));
+}
+
+#[test]
+fn too_little_shared_memory_is_a_clear_error_at_start() {
+    let mut options = PoolOptions::new(1);
+    options.sizing = Sizing { max_batch_floats: 1 << 40, ..DEFAULT_SIZING };
+    options.executable = Some(evaluator_exe());
+    let err = ProcessPool::start(options).err().expect("must not start").to_string();
+    assert!(err.contains("out of shared memory"), "{err}");
+}

@@ -1,0 +1,305 @@
+//! What crosses between the learner and the evaluator processes over iceoryx2 (zero-copy
+//! shared memory). Every type is `#[repr(C)]`, `Pod` and `ZeroCopySend` with a versioned type
+//! name; nothing on the wire is a `usize`.
+//!
+//! Services of one run, named `stepstone/<service>/...` and isolated by the file prefix
+//! derived from `<service>`:
+//! - `worlds` (learner -> evaluators): one sample per world: [`WorldHeader`] + the domain
+//!   TOML as bytes. Kept in the service history so that late evaluators receive it.
+//! - `batches` (learner -> evaluators): [`BatchHeader`] + `team_count x agents x weights`
+//!   weights, then one failure flag (0.0 or 1.0) per agent. Each batch names its target
+//!   evaluator; the others drop it.
+//! - `results` (evaluators -> learner): [`ResultHeader`] + one [`AgentOutcome`] per agent.
+//! - `batch-ready`, `result-ready`: events that wake the sleeping side.
+
+use bytemuck::{Pod, Zeroable};
+use iceoryx2::prelude::*;
+
+use crate::outcome::AgentOutcome;
+
+/// "STPS".
+pub const MAGIC: u32 = 0x5354_5053;
+/// The protocol version; bump on any change to these types or their meaning.
+pub const VERSION: u32 = 1;
+
+/// A batch of teams to evaluate.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("stepstone.BatchHeader.v1")]
+pub struct BatchHeader {
+    pub magic: u32,
+    pub version: u32,
+    pub batch_id: u64,
+    pub world_id: u64,
+    /// The evaluator (its process id) that is to evaluate this batch.
+    pub target: u32,
+    pub learner_pid: u32,
+    /// First team of this part within the learner's batch (informational).
+    pub team_start: u32,
+    pub team_count: u32,
+    pub agents_per_team: u32,
+    pub weights_per_agent: u32,
+    /// [`crate::RewardKind::code`], or [`SHUTDOWN`].
+    pub reward_kind: u32,
+    pub reserved: u32,
+}
+
+/// `BatchHeader::reward_kind` of a batch that tells its target to exit (`target` 0: all).
+pub const SHUTDOWN: u32 = 0xFFFF;
+
+/// A world: the domain config and the seed it is drawn from.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("stepstone.WorldHeader.v1")]
+pub struct WorldHeader {
+    pub magic: u32,
+    pub version: u32,
+    pub world_id: u64,
+    pub seed: u64,
+    pub learner_pid: u32,
+    pub reserved: u32,
+}
+
+/// What an evaluator sends back.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("stepstone.ResultHeader.v1")]
+pub struct ResultHeader {
+    pub magic: u32,
+    pub version: u32,
+    pub batch_id: u64,
+    /// The evaluator's process id.
+    pub evaluator: u32,
+    /// [`ResultKind`] as a code.
+    pub kind: u32,
+    /// [`WireError`] code when `kind` is `Error`.
+    pub error: u32,
+    pub team_count: u32,
+}
+
+/// Kinds of result samples.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ResultKind {
+    /// An evaluator announces itself (no payload).
+    Hello = 0,
+    /// Outcomes of a batch.
+    Outcomes = 1,
+    /// A batch was rejected; `error` says why.
+    Error = 2,
+    /// An evaluator leaves.
+    Bye = 3,
+}
+
+impl ResultKind {
+    pub fn from_code(code: u32) -> Option<ResultKind> {
+        [ResultKind::Hello, ResultKind::Outcomes, ResultKind::Error, ResultKind::Bye]
+            .into_iter()
+            .find(|k| *k as u32 == code)
+    }
+}
+
+/// Why an evaluator rejected a batch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[repr(u32)]
+pub enum WireError {
+    #[error("wrong magic number (not a stepstone sample)")]
+    BadMagic = 1,
+    #[error("protocol version mismatch (evaluator speaks version {VERSION})")]
+    BadVersion = 2,
+    #[error("payload size does not match the header's team, agent and weight counts")]
+    BadSize = 3,
+    #[error("a weight is NaN or infinite")]
+    NonFinite = 4,
+    #[error("the batch names a world the evaluator never received")]
+    UnknownWorld = 5,
+    #[error("unknown reward kind")]
+    BadKind = 6,
+    #[error("the batch does not fit the world's domain (rovers or weights per policy)")]
+    WrongShape = 7,
+    #[error("unknown error")]
+    Unknown = 0,
+}
+
+impl WireError {
+    pub fn from_code(code: u32) -> WireError {
+        use WireError::*;
+        [BadMagic, BadVersion, BadSize, NonFinite, UnknownWorld, BadKind, WrongShape]
+            .into_iter()
+            .find(|e| *e as u32 == code)
+            .unwrap_or(Unknown)
+    }
+}
+
+/// The service names of one run.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ServiceNames {
+    pub base: String,
+}
+
+impl ServiceNames {
+    /// Names under `base`, which may use `[A-Za-z0-9_-]` only (it also names files).
+    pub fn new(base: &str) -> Result<ServiceNames, String> {
+        if base.is_empty()
+            || base.len() > 64
+            || !base.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(format!("service name `{base}`: use 1 to 64 characters of [A-Za-z0-9_-]"));
+        }
+        Ok(ServiceNames { base: base.to_string() })
+    }
+
+    pub fn name(&self, what: &str) -> String {
+        format!("stepstone/{}/{what}", self.base)
+    }
+
+    /// The file prefix that isolates this run's shared memory and files from every other.
+    pub fn prefix(&self) -> String {
+        format!("stepstone_{}_", self.base)
+    }
+
+    /// The iceoryx2 config of this run.
+    pub fn config(&self) -> Result<iceoryx2::config::Config, String> {
+        let mut config = iceoryx2::config::Config::default();
+        config.global.prefix =
+            iceoryx2::prelude::FileName::new(self.prefix().as_bytes()).map_err(|e| format!("{e:?}"))?;
+        Ok(config)
+    }
+}
+
+/// How big the services are. Both sides must agree: they use [`DEFAULT_SIZING`] unless both
+/// are told otherwise.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Sizing {
+    /// Evaluator processes that may attach at once.
+    pub max_evaluators: usize,
+    /// Largest batch part, in floats.
+    pub max_batch_floats: usize,
+    /// Largest result part, in outcomes.
+    pub max_result_outcomes: usize,
+    /// Batches in flight at once, in all: every evaluator's subscriber sees every batch (each
+    /// names its target), so each queue holds them all. The learner keeps below this.
+    pub queue: usize,
+    /// Worlds kept for evaluators that attach late.
+    pub world_history: usize,
+}
+
+/// The sizes both sides use unless told otherwise.
+pub const DEFAULT_SIZING: Sizing =
+    Sizing { max_evaluators: 4, max_batch_floats: 1 << 19, max_result_outcomes: 1 << 15, queue: 16, world_history: 64 };
+
+impl Sizing {
+    /// Bytes of shared memory the batch service needs at most (the biggest segment).
+    pub fn batch_segment_bytes(&self) -> u64 {
+        let slots = (self.max_evaluators + 1) * (self.queue + 2) + self.queue * self.max_evaluators + 2;
+        slots as u64 * (self.max_batch_floats as u64 * 4 + 256)
+    }
+
+    /// Bytes all services of a run need at most, roughly.
+    pub fn total_bytes(&self) -> u64 {
+        let result = (self.queue * 2 + 4) as u64
+            * (self.max_result_outcomes as u64 * std::mem::size_of::<AgentOutcome>() as u64 + 256);
+        self.batch_segment_bytes() + self.max_evaluators as u64 * result + (self.world_history as u64 + 4) * 70_000
+    }
+}
+
+pub type Ipc = ipc_threadsafe::Service;
+
+/// The port factories of one run's services, opened or created with identical settings by
+/// both sides.
+pub struct Links {
+    pub batches: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], BatchHeader>,
+    pub results: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [AgentOutcome], ResultHeader>,
+    pub worlds: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], WorldHeader>,
+    pub batch_ready: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    pub result_ready: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+}
+
+impl Links {
+    pub fn open(node: &Node<Ipc>, names: &ServiceNames, sizing: &Sizing) -> Result<Links, String> {
+        let name = |what: &str| -> Result<ServiceName, String> {
+            names.name(what).as_str().try_into().map_err(|e| format!("service name {}: {e:?}", names.name(what)))
+        };
+        let ports = sizing.max_evaluators + 2;
+        let batches = node
+            .service_builder(&name("batches")?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<BatchHeader>()
+            .max_publishers(4)
+            .max_subscribers(ports)
+            .max_nodes(ports + 4)
+            .subscriber_max_buffer_size(sizing.queue)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| format!("{}: {e:?}", names.name("batches")))?;
+        let results = node
+            .service_builder(&name("results")?)
+            .publish_subscribe::<[AgentOutcome]>()
+            .user_header::<ResultHeader>()
+            .max_publishers(ports + 2)
+            .max_subscribers(4)
+            .max_nodes(ports + 4)
+            .subscriber_max_buffer_size(sizing.queue * ports)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| format!("{}: {e:?}", names.name("results")))?;
+        let worlds = node
+            .service_builder(&name("worlds")?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<WorldHeader>()
+            .max_publishers(4)
+            .max_subscribers(ports)
+            .max_nodes(ports + 4)
+            .history_size(sizing.world_history)
+            .subscriber_max_buffer_size(sizing.world_history)
+            .subscriber_max_borrowed_samples(2)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| format!("{}: {e:?}", names.name("worlds")))?;
+        let event = |what: &str| -> Result<_, String> {
+            node.service_builder(&name(what)?)
+                .event()
+                .max_notifiers(ports + 2)
+                .max_listeners(ports + 2)
+                .max_nodes(ports + 4)
+                .open_or_create()
+                .map_err(|e| format!("{}: {e:?}", names.name(what)))
+        };
+        Ok(Links { batches, results, worlds, batch_ready: event("batch-ready")?, result_ready: event("result-ready")? })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wire_layouts_are_fixed() {
+        assert_eq!((std::mem::size_of::<BatchHeader>(), std::mem::align_of::<BatchHeader>()), (56, 8));
+        assert_eq!((std::mem::size_of::<WorldHeader>(), std::mem::align_of::<WorldHeader>()), (32, 8));
+        assert_eq!((std::mem::size_of::<ResultHeader>(), std::mem::align_of::<ResultHeader>()), (32, 8));
+        assert_eq!((std::mem::size_of::<AgentOutcome>(), std::mem::align_of::<AgentOutcome>()), (24, 4));
+        // SAFETY: type_name is safe to call; it is unsafe only to discourage implementing it by hand.
+        unsafe {
+            assert_eq!(BatchHeader::type_name(), "stepstone.BatchHeader.v1");
+            assert_eq!(AgentOutcome::type_name(), "stepstone.AgentOutcome.v1");
+        }
+        let h = BatchHeader { magic: MAGIC, batch_id: 7, ..BatchHeader::default() };
+        let bytes = bytemuck::bytes_of(&h);
+        assert_eq!(&bytes[0..4], &MAGIC.to_ne_bytes());
+        assert_eq!(&bytes[8..16], &7u64.to_ne_bytes());
+    }
+
+    #[test]
+    fn names_are_checked_and_isolated() {
+        assert!(ServiceNames::new("run-1_a").is_ok());
+        assert!(ServiceNames::new("a/b").is_err());
+        assert!(ServiceNames::new("").is_err());
+        assert_ne!(ServiceNames::new("a").unwrap().prefix(), ServiceNames::new("b").unwrap().prefix());
+        assert!(ServiceNames::new("x").unwrap().config().is_ok());
+    }
+}
