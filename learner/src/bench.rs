@@ -168,3 +168,96 @@ pub fn run(setting: &Setting, budget: Duration, with_reference: bool) -> Result<
     setting.cpu = crate::results::cpu_model();
     Ok(Report { setting, fast, reference: slow })
 }
+
+/// One end-to-end measurement.
+#[derive(Clone, Debug, Serialize)]
+pub struct EndToEnd {
+    pub mode: String,
+    pub teams_per_batch: u32,
+    /// Team evaluations per second (D++), all client threads together.
+    pub rate: f64,
+    /// This rate over the in-process single-thread rate at the same batch size.
+    pub speedup: f64,
+    /// Share of the wall time the learner's threads spent writing batches into shared memory
+    /// and copying results out (multi-process modes).
+    pub transport_share: Option<f64>,
+}
+
+/// Team evaluations per second through `backend`, with `clients` threads each evaluating
+/// batches of `teams` teams in its own world, for about `budget`.
+fn backend_rate(
+    backend: &dyn crate::eval::Backend,
+    domain: &Domain,
+    teams: usize,
+    clients: usize,
+    budget: Duration,
+) -> Result<f64, String> {
+    let weights = random_weights(domain, teams, 3);
+    let failed = vec![false; domain.n_rovers()];
+    let deadline = Instant::now() + budget;
+    let counts: Vec<Result<usize, String>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..clients)
+            .map(|c| {
+                let (weights, failed) = (&weights, &failed);
+                scope.spawn(move || -> Result<usize, String> {
+                    let mut session = backend.open(domain, 100 + c as u64).map_err(|e| format!("{e:#}"))?;
+                    let mut out = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+                    session.evaluate(weights, failed, RewardKind::Dpp, &mut out).map_err(|e| format!("{e:#}"))?;
+                    let mut done = 0;
+                    while Instant::now() < deadline {
+                        session.evaluate(weights, failed, RewardKind::Dpp, &mut out).map_err(|e| format!("{e:#}"))?;
+                        done += teams;
+                    }
+                    Ok(done)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err("client thread panicked".into()))).collect()
+    });
+    let start = deadline - budget;
+    let total: usize = counts.into_iter().collect::<Result<Vec<_>, _>>()?.into_iter().sum();
+    Ok(total as f64 / (Instant::now() - start).as_secs_f64())
+}
+
+/// In-process single thread, 1 and 2 evaluator processes, at each batch size.
+pub fn end_to_end(
+    sizes: &[u32],
+    budget: Duration,
+    kernel: stepstone_evaluator::Kernel,
+) -> Result<Vec<EndToEnd>, String> {
+    let domain = Setting::standard().domain().map_err(|e| e.to_string())?;
+    let mut rows = Vec::new();
+    for &teams in sizes {
+        let teams_usize = teams as usize;
+        let local = crate::eval::InProcess { parallel_teams: false, kernel };
+        let base = backend_rate(&local, &domain, teams_usize, 1, budget)?;
+        rows.push(EndToEnd {
+            mode: "in-process, 1 thread".into(),
+            teams_per_batch: teams,
+            rate: base,
+            speedup: 1.0,
+            transport_share: None,
+        });
+        for processes in [1usize, 2] {
+            let mut options = crate::ipc::PoolOptions::new(processes);
+            options.kernel = kernel;
+            let pool = crate::ipc::ProcessPool::start(options).map_err(|e| format!("{e:#}"))?;
+            pool.wait_for_evaluators(processes, Duration::from_secs(20)).map_err(|e| format!("{e:#}"))?;
+            let before = pool.stats();
+            let wall = Instant::now();
+            // Two clients per process keep a batch queued while another is evaluated.
+            let rate = backend_rate(&pool, &domain, teams_usize, 2 * processes, budget)?;
+            let elapsed = wall.elapsed().as_secs_f64();
+            let after = pool.stats();
+            let transport_ns = (after.send_ns - before.send_ns) + (after.receive_ns - before.receive_ns);
+            rows.push(EndToEnd {
+                mode: format!("{processes} evaluator process{}", if processes == 1 { "" } else { "es" }),
+                teams_per_batch: teams,
+                rate,
+                speedup: rate / base,
+                transport_share: Some(transport_ns as f64 / 1e9 / (elapsed * (2 * processes) as f64)),
+            });
+        }
+    }
+    Ok(rows)
+}

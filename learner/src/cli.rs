@@ -52,6 +52,10 @@ pub struct BenchArgs {
     /// Skip the reference (for large teams, where it takes hours); its rates print as 0.
     #[arg(long)]
     pub no_reference: bool,
+    /// End to end instead: D++ team evaluations per second in-process on one thread and
+    /// through 1 and 2 evaluator processes, at 30 and 3000 teams per batch.
+    #[arg(long)]
+    pub end_to_end: bool,
 }
 
 #[derive(Debug, clap::Args)]

@@ -26,6 +26,28 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
     if args.teams == 0 {
         return Err(Failure::input("--teams: must be at least 1"));
     }
+    if args.end_to_end {
+        let kernel = super::kernel_arg(args.kernel.as_deref())?;
+        let rows =
+            bench::end_to_end(&[30, 3000], Duration::from_secs_f64(args.seconds), kernel).map_err(Failure::Runtime)?;
+        if args.json {
+            return print_line(&serde_json::to_string(&rows).map_err(|e| Failure::runtime(e.to_string()))?);
+        }
+        let mut lines = vec![format!(
+            "end to end, D++, standard setting, kernel {}; {}",
+            kernel.name(),
+            crate::results::cpu_model()
+        )];
+        lines.push(format!("{:26} {:>6} {:>14} {:>9} {:>10}", "mode", "teams", "teams/s", "speedup", "transport"));
+        for r in &rows {
+            let share = r.transport_share.map_or("-".to_string(), |s| format!("{:.2}%", 100.0 * s));
+            lines.push(format!(
+                "{:26} {:>6} {:>14.0} {:>8.2}x {:>10}",
+                r.mode, r.teams_per_batch, r.rate, r.speedup, share
+            ));
+        }
+        return print_line(&lines.join("\n"));
+    }
     let report =
         bench::run(&setting, Duration::from_secs_f64(args.seconds), !args.no_reference).map_err(Failure::Runtime)?;
     if args.json {
