@@ -36,7 +36,9 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     install_interrupt_handler(Arc::clone(&stop));
     let units = runner::units(&experiment).len();
     let log = Log::new(units, &experiment.name);
-    let (backend, trial_threads): (Box<dyn Backend>, usize) = if args.in_process {
+    // The stateless domain has no rollouts to hand out: it always runs in-process.
+    let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
+    let (backend, trial_threads): (Box<dyn Backend>, usize) = if args.in_process || stateless {
         (Box::new(InProcess { parallel_teams: units < workers, kernel }), workers)
     } else {
         let mut options = PoolOptions::new(workers);

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Runs every thesis preset (SPEC section 7) at its defaults into results/<preset>/, then drops
+# the raw per-trial curves.csv of each (regenerate it by running the preset again): what stays
+# is the aggregated mean_curves.csv, summary.json, README.md, config.toml and the plots.
+# Usage: scripts/reproduce.sh [preset ...]   (default: all presets)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release -q -p stepstone -p stepstone-evaluator
+presets=("$@")
+if [ ${#presets[@]} -eq 0 ]; then
+  presets=(fig4.2 fig4.3 fig4.4 fig4.5 fig5.3 fig5.4 fig5.5 fig5.6 fig5.7 fig5.8 fig5.9 fig5.10)
+fi
+start=$(date +%s)
+for p in "${presets[@]}"; do
+  rm -rf "results/$p"
+  ./target/release/stepstone run "$p" --out "results/$p"
+  rm -f "results/$p/curves.csv"
+done
+echo "reproduction of ${presets[*]}: $(( $(date +%s) - start )) s wall"
