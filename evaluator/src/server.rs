@@ -100,27 +100,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         // Block until a batch is announced (or time passes, to watch the learner).
         let _ = wake.timed_wait(|_| {}, Duration::from_millis(200));
         while let Ok(Some(_)) = wake.try_wait(|_| {}).map(|n| (n > 0).then_some(())) {}
-        while let Ok(Some(sample)) = worlds.receive() {
-            let h = *sample.user_header();
-            if h.magic != MAGIC || h.version != VERSION {
-                log(&format!("world {}: rejected: wrong magic or version", h.world_id));
-                continue;
-            }
-            let text = String::from_utf8_lossy(sample.payload());
-            match Domain::from_toml(&text) {
-                Ok(domain) => {
-                    evaluators.entry(h.world_id).or_insert_with(|| {
-                        Evaluator::for_seed(&domain, h.seed)
-                            .with_kernel(options.kernel)
-                            .unwrap_or_else(|| Evaluator::for_seed(&domain, h.seed))
-                    });
-                }
-                Err(e) => log(&format!("world {}: rejected: {e}", h.world_id)),
-            }
-            if learner.is_none() && h.learner_pid != 0 {
-                learner = Some(h.learner_pid);
-            }
-        }
+        drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
         while let Ok(Some(sample)) = batches.receive() {
             let h = *sample.user_header();
             if h.target != me && h.target != 0 {
@@ -132,7 +112,13 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
             if learner.is_none() && h.learner_pid != 0 && h.magic == MAGIC {
                 learner = Some(h.learner_pid);
             }
-            match check(&h, sample.payload(), &evaluators) {
+            let mut verdict = check(&h, sample.payload(), &evaluators);
+            if verdict == Err(WireError::UnknownWorld) {
+                // The world may have arrived after this round drained the worlds.
+                drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
+                verdict = check(&h, sample.payload(), &evaluators);
+            }
+            match verdict {
                 Err(error) => {
                     log(&format!("batch {}: rejected: {error}", h.batch_id));
                     let header = ResultHeader {
@@ -189,6 +175,37 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
     let bye = ResultHeader { kind: ResultKind::Bye as u32, ..hello };
     let _ = send(bye, 0, &mut |_| {});
     Ok(())
+}
+
+type WorldSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, [u8], stepstone_shared::wire::WorldHeader>;
+
+/// Takes every world sample waiting: builds its evaluator, learns the learner's pid.
+fn drain_worlds(
+    worlds: &WorldSubscriber,
+    evaluators: &mut HashMap<u64, Evaluator>,
+    learner: &mut Option<u32>,
+    kernel: Kernel,
+) {
+    while let Ok(Some(sample)) = worlds.receive() {
+        let h = *sample.user_header();
+        if h.magic != MAGIC || h.version != VERSION {
+            log(&format!("world {}: rejected: wrong magic or version", h.world_id));
+            continue;
+        }
+        let text = String::from_utf8_lossy(sample.payload());
+        match Domain::from_toml(&text) {
+            Ok(domain) => {
+                evaluators.entry(h.world_id).or_insert_with(|| {
+                    let evaluator = Evaluator::for_seed(&domain, h.seed);
+                    evaluator.clone().with_kernel(kernel).unwrap_or(evaluator)
+                });
+            }
+            Err(e) => log(&format!("world {}: rejected: {e}", h.world_id)),
+        }
+        if learner.is_none() && h.learner_pid != 0 {
+            *learner = Some(h.learner_pid);
+        }
+    }
 }
 
 /// Checks a batch sample against its header and the known worlds.

@@ -26,6 +26,28 @@ pub enum Command {
     Presets,
     /// Team evaluations per second of the fast path and of the scalar reference.
     Bench(BenchArgs),
+    /// Serve as an evaluator process (what `stepstone-evaluator` does; used when that
+    /// executable is not installed next to this one).
+    #[command(hide = true)]
+    Evaluator(EvaluatorArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvaluatorArgs {
+    #[arg(long)]
+    pub service: String,
+    #[arg(long)]
+    pub core: Option<usize>,
+    #[arg(long)]
+    pub parent: Option<u32>,
+    #[arg(long)]
+    pub max_evaluators: usize,
+    #[arg(long)]
+    pub max_batch_floats: usize,
+    #[arg(long)]
+    pub max_result_outcomes: usize,
+    #[arg(long)]
+    pub kernel: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]

@@ -199,19 +199,27 @@ fn shm_free_bytes() -> Option<u64> {
     (rc == 0).then(|| stat.f_bavail as u64 * stat.f_frsize as u64)
 }
 
-fn evaluator_executable(options: &PoolOptions) -> anyhow::Result<PathBuf> {
+/// The evaluator command: `options.executable`, `$STEPSTONE_EVALUATOR`, `stepstone-evaluator`
+/// next to this executable, or else this `stepstone` executable's hidden `evaluator`
+/// subcommand (so `cargo run -p stepstone` works without the other binary).
+fn evaluator_command(options: &PoolOptions) -> anyhow::Result<Command> {
     if let Some(path) = &options.executable {
-        return Ok(path.clone());
+        return Ok(Command::new(path));
     }
     if let Ok(path) = std::env::var("STEPSTONE_EVALUATOR") {
-        return Ok(PathBuf::from(path));
+        return Ok(Command::new(path));
     }
     let exe = std::env::current_exe().context("cannot find this executable")?;
     let dir = exe.parent().map(Path::to_path_buf).unwrap_or_default();
     for candidate in [dir.join("stepstone-evaluator"), dir.join("../stepstone-evaluator")] {
         if candidate.exists() {
-            return Ok(candidate);
+            return Ok(Command::new(candidate));
         }
+    }
+    if exe.file_stem().is_some_and(|s| s == "stepstone") {
+        let mut cmd = Command::new(exe);
+        cmd.arg("evaluator");
+        return Ok(cmd);
     }
     bail!(
         "cannot find the stepstone-evaluator executable next to {} (build it, or set STEPSTONE_EVALUATOR)",
@@ -220,9 +228,8 @@ fn evaluator_executable(options: &PoolOptions) -> anyhow::Result<PathBuf> {
 }
 
 fn spawn(shared_options: &PoolOptions, names: &ServiceNames, core: Option<usize>) -> anyhow::Result<Child> {
-    let exe = evaluator_executable(shared_options)?;
+    let mut cmd = evaluator_command(shared_options)?;
     let s = &shared_options.sizing;
-    let mut cmd = Command::new(&exe);
     cmd.arg("--service")
         .arg(&names.base)
         .arg("--parent")
@@ -239,7 +246,7 @@ fn spawn(shared_options: &PoolOptions, names: &ServiceNames, core: Option<usize>
     if let Some(core) = core {
         cmd.arg("--core").arg(core.to_string());
     }
-    cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))
+    cmd.spawn().with_context(|| format!("cannot start {:?}", cmd.get_program()))
 }
 
 impl ProcessPool {

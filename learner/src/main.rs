@@ -9,6 +9,7 @@ fn main() {
         Command::Score(args) => commands::score::run(args),
         Command::Run(args) => commands::run::run(args),
         Command::Bench(args) => commands::bench::run(args),
+        Command::Evaluator(args) => commands::evaluator(args),
         Command::Presets => {
             let lines: Vec<String> = stepstone::experiment::PRESETS
                 .iter()

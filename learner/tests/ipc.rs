@@ -324,3 +324,34 @@ fn too_little_shared_memory_is_a_clear_error_at_start() {
     let err = ProcessPool::start(options).err().expect("must not start").to_string();
     assert!(err.contains("out of shared memory"), "{err}");
 }
+
+#[test]
+fn an_evaluator_started_by_hand_attaches_to_a_running_learner() {
+    use stepstone::eval::{Backend, InProcess};
+    use stepstone_shared::RewardKind;
+    let service = format!("hand-{}", std::process::id());
+    let mut options = PoolOptions::new(0);
+    options.service = Some(service.clone());
+    let pool = ProcessPool::start(options).unwrap();
+    // The `stepstone` executable's own `evaluator` subcommand, started by hand.
+    let s = DEFAULT_SIZING;
+    let mut hand = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+        .args(["evaluator", "--service", &service, "--max-evaluators", &s.max_evaluators.to_string()])
+        .args(["--max-batch-floats", &s.max_batch_floats.to_string(), "--max-result-outcomes", &s.max_result_outcomes.to_string()])
+        .spawn()
+        .unwrap();
+    pool.wait_for_evaluators(1, Duration::from_secs(20)).unwrap();
+    assert_eq!(pool.evaluators(), vec![hand.id()]);
+    let domain = Domain::from_toml("coupling = 3").unwrap();
+    let weights: Vec<f32> = (0..5 * domain.n_rovers() * domain.n_weights()).map(|k| ((k * 37 % 101) as f32 / 50.0) - 1.0).collect();
+    let failed = vec![false; domain.n_rovers()];
+    let mut remote = vec![AgentOutcome::default(); 5 * domain.n_rovers()];
+    pool.open(&domain, 4).unwrap().evaluate(&weights, &failed, RewardKind::Dpp, &mut remote).unwrap();
+    let mut local = vec![AgentOutcome::default(); 5 * domain.n_rovers()];
+    InProcess::new().open(&domain, 4).unwrap().evaluate(&weights, &failed, RewardKind::Dpp, &mut local).unwrap();
+    assert_eq!(remote, local);
+    drop(pool);
+    // The pool's shutdown message reaches hand-started evaluators too.
+    wait_for("the hand-started evaluator to exit", Duration::from_secs(5), || matches!(hand.try_wait(), Ok(Some(_))));
+    assert!(files_of(&service).is_empty(), "{:?}", files_of(&service));
+}

@@ -19,3 +19,21 @@ pub fn kernel_arg(name: Option<&str>) -> Result<Kernel, Failure> {
     }
     Ok(kernel)
 }
+
+/// `stepstone evaluator`: the evaluator process's loop, in this executable.
+pub fn evaluator(args: &crate::cli::EvaluatorArgs) -> Result<(), Failure> {
+    let kernel = kernel_arg(args.kernel.as_deref())?;
+    let options = stepstone_evaluator::server::ServeOptions {
+        service: args.service.clone(),
+        core: args.core,
+        parent_pid: args.parent,
+        kernel,
+        sizing: stepstone_shared::wire::Sizing {
+            max_evaluators: args.max_evaluators,
+            max_batch_floats: args.max_batch_floats,
+            max_result_outcomes: args.max_result_outcomes,
+            ..stepstone_shared::wire::DEFAULT_SIZING
+        },
+    };
+    stepstone_evaluator::server::serve(&options).map_err(Failure::Runtime)
+}
