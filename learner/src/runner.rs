@@ -84,6 +84,34 @@ pub fn recorded(s: u32, length: u32, every: u32) -> bool {
     s % every == 0 || s + 1 == length
 }
 
+/// Keeps every `every`-th point of a curve (and the last), with the mean `c_i` of the steps
+/// in between.
+struct Recorder {
+    points: Vec<Point>,
+    length: u32,
+    every: u32,
+    c_sum: f64,
+    c_count: u32,
+}
+
+impl Recorder {
+    fn new(length: u32, every: u32) -> Recorder {
+        Recorder { points: Vec::new(), length, every, c_sum: 0.0, c_count: 0 }
+    }
+
+    fn observe(&mut self, step: u32, calls_to_g: u64, performance: f64, mean_c: Option<f64>) {
+        if let Some(c) = mean_c {
+            self.c_sum += c;
+            self.c_count += 1;
+        }
+        if recorded(step, self.length, self.every) {
+            let mean_c = mean_c.map(|_| self.c_sum / self.c_count as f64);
+            (self.c_sum, self.c_count) = (0.0, 0);
+            self.points.push(Point { step, calls_to_g, performance, mean_c });
+        }
+    }
+}
+
 /// Runs one trial; `None` when `stop` was raised before it finished.
 pub fn run_unit(
     experiment: &Experiment,
@@ -94,20 +122,7 @@ pub fn run_unit(
     let variant = &experiment.variants[unit.variant];
     let seed = trial_seed(experiment.seed, unit.trial as u64);
     let length = variant.setting.length();
-    let every = experiment.record_every;
-    let mut points = Vec::new();
-    let (mut c_sum, mut c_count) = (0.0, 0u32);
-    let mut take_c = |mean_c: Option<f64>, record: bool| -> Option<f64> {
-        let c = mean_c?;
-        c_sum += c;
-        c_count += 1;
-        if !record {
-            return None;
-        }
-        let mean = c_sum / c_count as f64;
-        (c_sum, c_count) = (0.0, 0);
-        Some(mean)
-    };
+    let mut recorder = Recorder::new(length, experiment.record_every);
     match &variant.setting {
         Setting::Rover { learner, domain, failures } => {
             let session = backend.open(domain, seed)?;
@@ -119,22 +134,13 @@ pub fn run_unit(
                 }
                 let stats = trial.step()?;
                 g_computed = stats.g_computed;
-                let record = recorded(s, length, every);
-                let mean_c = take_c(stats.mean_c, record);
-                if record {
-                    points.push(Point {
-                        step: s,
-                        calls_to_g: stats.calls_to_g,
-                        performance: stats.performance,
-                        mean_c,
-                    });
-                }
+                recorder.observe(s, stats.calls_to_g, stats.performance, stats.mean_c);
             }
             let path = if experiment.paths {
                 let champion = trial.champion().to_vec();
                 let failed = trial.failed().to_vec();
                 let world = trial.session().world().clone();
-                let performance = points.last().map_or(0.0, |p| p.performance);
+                let performance = recorder.points.last().map_or(0.0, |p| p.performance);
                 let mut session = backend.open(domain, seed)?;
                 let traj = session.rollout(&champion, &failed)?;
                 Some(PathRecord {
@@ -147,7 +153,7 @@ pub fn run_unit(
             } else {
                 None
             };
-            Ok(Some(TrialRecord { unit, points, g_computed: Some(g_computed), path }))
+            Ok(Some(TrialRecord { unit, points: recorder.points, g_computed: Some(g_computed), path }))
         }
         Setting::Stateless(params) => {
             let mut trial = StatelessTrial::new(params, unit.reward, seed);
@@ -156,18 +162,9 @@ pub fn run_unit(
                     return Ok(None);
                 }
                 let stats = trial.step();
-                let record = recorded(s, length, every);
-                let mean_c = take_c(stats.mean_c, record);
-                if record {
-                    points.push(Point {
-                        step: s,
-                        calls_to_g: stats.calls_to_g,
-                        performance: stats.performance,
-                        mean_c,
-                    });
-                }
+                recorder.observe(s, stats.calls_to_g, stats.performance, stats.mean_c);
             }
-            Ok(Some(TrialRecord { unit, points, g_computed: None, path: None }))
+            Ok(Some(TrialRecord { unit, points: recorder.points, g_computed: None, path: None }))
         }
     }
 }

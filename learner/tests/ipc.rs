@@ -337,13 +337,19 @@ fn an_evaluator_started_by_hand_attaches_to_a_running_learner() {
     let s = DEFAULT_SIZING;
     let mut hand = Command::new(env!("CARGO_BIN_EXE_stepstone"))
         .args(["evaluator", "--service", &service, "--max-evaluators", &s.max_evaluators.to_string()])
-        .args(["--max-batch-floats", &s.max_batch_floats.to_string(), "--max-result-outcomes", &s.max_result_outcomes.to_string()])
+        .args([
+            "--max-batch-floats",
+            &s.max_batch_floats.to_string(),
+            "--max-result-outcomes",
+            &s.max_result_outcomes.to_string(),
+        ])
         .spawn()
         .unwrap();
     pool.wait_for_evaluators(1, Duration::from_secs(20)).unwrap();
     assert_eq!(pool.evaluators(), vec![hand.id()]);
     let domain = Domain::from_toml("coupling = 3").unwrap();
-    let weights: Vec<f32> = (0..5 * domain.n_rovers() * domain.n_weights()).map(|k| ((k * 37 % 101) as f32 / 50.0) - 1.0).collect();
+    let weights: Vec<f32> =
+        (0..5 * domain.n_rovers() * domain.n_weights()).map(|k| ((k * 37 % 101) as f32 / 50.0) - 1.0).collect();
     let failed = vec![false; domain.n_rovers()];
     let mut remote = vec![AgentOutcome::default(); 5 * domain.n_rovers()];
     pool.open(&domain, 4).unwrap().evaluate(&weights, &failed, RewardKind::Dpp, &mut remote).unwrap();
