@@ -93,13 +93,25 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
     let mut learner = options.parent_pid;
     let mut last_check = Instant::now();
     let mut last_hello = Instant::now();
+    let mut worked = false;
     'serve: loop {
         if node.wait(Duration::ZERO).is_err() {
             break;
         }
-        // Block until a batch is announced (or time passes, to watch the learner).
-        let _ = wake.timed_wait(|_| {}, Duration::from_millis(200));
-        while let Ok(Some(_)) = wake.try_wait(|_| {}).map(|n| (n > 0).then_some(())) {}
+        // Right after work, poll for the next batch a little (a wake-up across cores costs
+        // 20-35 us here); otherwise block until a batch is announced, or until it is time to
+        // check on the learner.
+        let spin_until = Instant::now() + Duration::from_micros(if worked { 50 } else { 0 });
+        let mut announced = false;
+        while Instant::now() < spin_until && !announced {
+            announced = batches.has_samples().unwrap_or(false);
+            std::hint::spin_loop();
+        }
+        if !announced {
+            let _ = wake.timed_wait(|_| {}, Duration::from_millis(200));
+        }
+        let _ = wake.try_wait(|_| {});
+        worked = false;
         drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
         while let Ok(Some(sample)) = batches.receive() {
             let h = *sample.user_header();
@@ -147,6 +159,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                         team_count: h.team_count,
                     };
                     let batch = Batch { weights: &payload[..weights_len], failed: &failed, kind };
+                    worked = true;
                     let agents = h.team_count as usize * h.agents_per_team as usize;
                     send(header, agents, &mut |out| {
                         // Checked above; evaluation cannot fail now.
