@@ -1,8 +1,10 @@
 //! Cooperative coevolution for the continuous rover domain (SPEC section 5, Algorithm 2).
 //!
-//! The population is stored team-major: row `(m, j)` is member `m` of rover `j`'s pool, so
-//! after the pools are shuffled, rows `m * n_rovers .. (m + 1) * n_rovers` are exactly team
-//! `m` and the whole population is the batch handed to evaluation, with no staging copy.
+//! Only the parents are stored. Each generation the pools are shuffled into `2k` teams and
+//! the teams are written, parents copied and children mutated on the spot, straight into
+//! the memory evaluation reads (a loaned shared-memory sample with evaluator processes): no
+//! staging copy. Each child has its own random stream, so it can be written again, the
+//! same, for the champion team, for the next parents, or for a batch that must be resent.
 
 use rand::RngExt;
 use rand::seq::SliceRandom;
@@ -56,24 +58,29 @@ pub struct GenerationStats {
     pub mean_c: Option<f64>,
 }
 
-/// The population of all pools.
+/// The parents of every pool. Offspring are never stored: each child has its own random
+/// stream (generation, pool, child), so it is written wherever it is needed (straight into
+/// the batch being evaluated, the champion team, the next parents) and is the same each time.
 #[derive(Clone, Debug)]
 pub struct Population {
     pub n_pools: usize,
     pub n_weights: usize,
-    /// Parents per pool, `k`.
+    /// Parents per pool, `k`; a pool holds `2k` members in a generation (parents `0..k`,
+    /// member `k + c` is parent `c`'s child).
     pub parents: usize,
-    /// `2k x n_pools x n_weights`: rows `0..k` hold parents, `k..2k` offspring.
+    /// `k x n_pools x n_weights`: parent `m` of pool `j` at `(m * n_pools + j) * n_weights`.
     pub weights: Vec<f32>,
-    /// `2k x n_pools` fitness of the last evaluation.
-    pub fitness: Vec<f32>,
+    /// Mutation probability and standard deviation.
+    pub rate: f64,
+    pub sigma: f64,
+    seed: u64,
 }
 
 impl Population {
     /// `k` random `N(0, 1)` policies per pool, from the trial's init stream.
-    pub fn random(seed: u64, n_pools: usize, n_weights: usize, parents: usize) -> Population {
+    pub fn random(seed: u64, n_pools: usize, n_weights: usize, parents: usize, rate: f64, sigma: f64) -> Population {
         let mut rng = stream_rng(seed, Stream::Init, 0);
-        let mut weights = vec![0.0f32; 2 * parents * n_pools * n_weights];
+        let mut weights = vec![0.0f32; parents * n_pools * n_weights];
         for j in 0..n_pools {
             for m in 0..parents {
                 let at = (m * n_pools + j) * n_weights;
@@ -82,102 +89,91 @@ impl Population {
                 }
             }
         }
-        Population { n_pools, n_weights, parents, weights, fitness: vec![0.0; 2 * parents * n_pools] }
+        Population { n_pools, n_weights, parents, weights, rate, sigma, seed }
     }
 
-    /// The policy in row `(member, pool)`.
-    pub fn policy(&self, member: usize, pool: usize) -> &[f32] {
-        let at = (member * self.n_pools + pool) * self.n_weights;
+    /// Parent `m` of pool `j`.
+    pub fn parent(&self, m: usize, j: usize) -> &[f32] {
+        let at = (m * self.n_pools + j) * self.n_weights;
         &self.weights[at..at + self.n_weights]
     }
 
-    fn policy_mut(&mut self, member: usize, pool: usize) -> &mut [f32] {
-        let at = (member * self.n_pools + pool) * self.n_weights;
-        &mut self.weights[at..at + self.n_weights]
-    }
-
-    /// Every parent yields one offspring in row `k + m`; each offspring weight is perturbed by
-    /// `N(0, sigma)` with probability `rate`.
-    pub fn mutate(&mut self, rng: &mut impl rand::Rng, rate: f64, sigma: f64) {
-        let normal = Normal::new(0.0f64, sigma).expect("validated sigma");
+    /// Writes member `member` (`0..2k`) of pool `j` in generation `generation` into `dst`:
+    /// a parent as it is, or a child: its parent with each weight perturbed by `N(0, sigma)`
+    /// with probability `rate`, from the child's own stream.
+    pub fn write_member(&self, generation: u32, j: usize, member: usize, dst: &mut [f32]) {
         let k = self.parents;
-        for j in 0..self.n_pools {
-            for m in 0..k {
-                let (parent_at, child_at) =
-                    ((m * self.n_pools + j) * self.n_weights, ((k + m) * self.n_pools + j) * self.n_weights);
-                self.weights.copy_within(parent_at..parent_at + self.n_weights, child_at);
-                for w in &mut self.weights[child_at..child_at + self.n_weights] {
-                    if rng.random::<f64>() < rate {
-                        *w += normal.sample(rng) as f32;
-                    }
+        let parent = member % k;
+        dst.copy_from_slice(self.parent(parent, j));
+        if member >= k {
+            let index = ((generation as u64) << 32) | (j * k + parent) as u64;
+            let mut rng = stream_rng(self.seed, Stream::Mutation, index);
+            let normal = Normal::new(0.0f64, self.sigma).expect("validated sigma");
+            for w in dst.iter_mut() {
+                if rng.random::<f64>() < self.rate {
+                    *w += normal.sample(&mut rng) as f32;
                 }
             }
         }
     }
 
-    /// Shuffles every pool independently (team formation).
-    pub fn shuffle(&mut self, rng: &mut impl rand::Rng, scratch: &mut Vec<f32>, order: &mut Vec<usize>) {
-        let members = 2 * self.parents;
-        for j in 0..self.n_pools {
-            order.clear();
-            order.extend(0..members);
-            order.shuffle(rng);
-            self.permute_pool(j, order, scratch);
+    /// The teams of a generation: `order[j][m]` is the member of pool `j` in team `m`, each
+    /// pool shuffled independently, so every member of every pool plays in exactly one team.
+    pub fn form_teams(&self, generation: u32, order: &mut Vec<Vec<usize>>) {
+        let mut rng = stream_rng(self.seed, Stream::Shuffle, generation as u64);
+        order.resize_with(self.n_pools, Vec::new);
+        for pool in order.iter_mut() {
+            pool.clear();
+            pool.extend(0..2 * self.parents);
+            pool.shuffle(&mut rng);
         }
     }
 
-    /// Row `m` of pool `j` becomes the former row `order[m]`.
-    fn permute_pool(&mut self, j: usize, order: &[usize], scratch: &mut Vec<f32>) {
-        let nw = self.n_weights;
-        scratch.clear();
-        for &from in order {
-            scratch.extend_from_slice(self.policy(from, j));
-        }
-        for m in 0..order.len() {
-            self.policy_mut(m, j).copy_from_slice(&scratch[m * nw..(m + 1) * nw]);
-        }
-    }
-
-    /// Epsilon-greedy selection of `k` survivors per pool (into rows `0..k`, in the order
-    /// selected): with probability `1 - epsilon` the fittest remaining policy, else a uniformly
-    /// random remaining one. Ties go to the lower row.
-    pub fn select(&mut self, rng: &mut impl rand::Rng, epsilon: f64, scratch: &mut Vec<f32>, order: &mut Vec<usize>) {
-        let members = 2 * self.parents;
-        let mut remaining: Vec<usize> = Vec::with_capacity(members);
-        for j in 0..self.n_pools {
-            remaining.clear();
-            remaining.extend(0..members);
-            order.clear();
-            for _ in 0..self.parents {
-                let pick = if rng.random::<f64>() < 1.0 - epsilon {
-                    let mut best = 0;
-                    for (r, &m) in remaining.iter().enumerate() {
-                        if self.fitness[m * self.n_pools + j] > self.fitness[remaining[best] * self.n_pools + j] {
-                            best = r;
-                        }
-                    }
-                    best
-                } else {
-                    rng.random_range(0..remaining.len())
-                };
-                order.push(remaining.remove(pick));
-            }
-            // Rows k..2k are overwritten by the next mutation; keep them in any order.
-            order.extend(remaining.iter().copied());
-            self.permute_pool(j, order, scratch);
-        }
-    }
-
-    /// The fittest member of pool `j` (lowest row among ties).
-    pub fn fittest(&self, j: usize) -> usize {
-        let mut best = 0;
-        for m in 1..2 * self.parents {
-            if self.fitness[m * self.n_pools + j] > self.fitness[best * self.n_pools + j] {
-                best = m;
+    /// Writes teams `first..` of a generation (`dst` holds whole teams) in team-major order.
+    pub fn write_teams(&self, generation: u32, order: &[Vec<usize>], first: usize, dst: &mut [f32]) {
+        let (n, nw) = (self.n_pools, self.n_weights);
+        for (t, team) in dst.chunks_exact_mut(n * nw).enumerate() {
+            for (j, slot) in team.chunks_exact_mut(nw).enumerate() {
+                self.write_member(generation, j, order[j][first + t], slot);
             }
         }
-        best
     }
+
+    /// Makes the selected members (per pool, `k` of them, in order) the next parents.
+    pub fn advance(&mut self, generation: u32, survivors: &[Vec<usize>]) {
+        let (n, nw) = (self.n_pools, self.n_weights);
+        let mut next = vec![0.0f32; self.weights.len()];
+        for (j, chosen) in survivors.iter().enumerate() {
+            for (m, &member) in chosen.iter().enumerate() {
+                let at = (m * n + j) * nw;
+                self.write_member(generation, j, member, &mut next[at..at + nw]);
+            }
+        }
+        self.weights = next;
+    }
+}
+
+/// Epsilon-greedy selection of `k` of the members with fitness `fitness` (SPEC section 5):
+/// `k` times, with probability `1 - epsilon` the fittest remaining member (the lowest index
+/// among ties), else a uniformly random remaining one.
+pub fn select(fitness: &[f32], k: usize, epsilon: f64, rng: &mut impl rand::Rng) -> Vec<usize> {
+    let mut remaining: Vec<usize> = (0..fitness.len()).collect();
+    let mut chosen = Vec::with_capacity(k);
+    for _ in 0..k.min(fitness.len()) {
+        let pick = if rng.random::<f64>() < 1.0 - epsilon {
+            let mut best = 0;
+            for (r, &m) in remaining.iter().enumerate() {
+                if fitness[m] > fitness[remaining[best]] {
+                    best = r;
+                }
+            }
+            best
+        } else {
+            rng.random_range(0..remaining.len())
+        };
+        chosen.push(remaining.remove(pick));
+    }
+    chosen
 }
 
 /// The rovers that fail under `plan` for the trial seeded `seed`: `round(fraction * N)` of
@@ -204,10 +200,12 @@ pub struct Trial<'a> {
     session: Box<dyn Session>,
     n_rovers: usize,
     outcomes: Vec<AgentOutcome>,
+    /// `order[j][m]`: the member of pool `j` in team `m` this generation.
+    order: Vec<Vec<usize>>,
+    /// `fitness[j][member]` of this generation.
+    fitness: Vec<Vec<f32>>,
     champion: Vec<f32>,
     champion_out: Vec<AgentOutcome>,
-    scratch: Vec<f32>,
-    order: Vec<usize>,
     calls_to_g: u64,
     g_computed: u64,
     failed_plan: Vec<bool>,
@@ -231,14 +229,14 @@ impl<'a> Trial<'a> {
             kind,
             params,
             failures,
-            population: Population::random(seed, n, domain.n_weights(), k),
+            population: Population::random(seed, n, domain.n_weights(), k, params.mutation_rate, params.mutation_sigma),
             session,
             n_rovers: n,
             outcomes: vec![AgentOutcome::default(); 2 * k * n],
+            order: Vec::new(),
+            fitness: vec![vec![0.0; 2 * k]; n],
             champion: vec![0.0; n * domain.n_weights()],
             champion_out: vec![AgentOutcome::default(); n],
-            scratch: Vec::new(),
-            order: Vec::new(),
             calls_to_g: 0,
             g_computed: 0,
             failed_plan: failures.map_or_else(|| vec![false; n], |plan| failing_rovers(seed, n, plan.fraction)),
@@ -247,7 +245,8 @@ impl<'a> Trial<'a> {
         }
     }
 
-    /// Runs one generation: mutate, form teams, evaluate, measure the champion team, select.
+    /// Runs one generation: form teams of parents and offspring (written straight into the
+    /// evaluation's memory), evaluate, measure the champion team, select the next parents.
     pub fn step(&mut self) -> anyhow::Result<GenerationStats> {
         let g = self.generation;
         if let Some(plan) = self.failures {
@@ -255,34 +254,35 @@ impl<'a> Trial<'a> {
                 self.failed.copy_from_slice(&self.failed_plan);
             }
         }
-        let pop = &mut self.population;
-        pop.mutate(
-            &mut stream_rng(self.seed, Stream::Mutation, g as u64),
-            self.params.mutation_rate,
-            self.params.mutation_sigma,
-        );
-        pop.shuffle(&mut stream_rng(self.seed, Stream::Shuffle, g as u64), &mut self.scratch, &mut self.order);
-        self.session.evaluate(&pop.weights, &self.failed, self.kind, &mut self.outcomes)?;
-        let mut c_sum = 0u64;
-        for (fitness, outcome) in pop.fitness.iter_mut().zip(&self.outcomes) {
-            *fitness = outcome.reward(self.kind);
-            self.calls_to_g += outcome.g_calls as u64;
-            self.g_computed += outcome.g_computed as u64;
-            c_sum += outcome.c as u64;
+        let k = self.population.parents;
+        self.population.form_teams(g, &mut self.order);
+        {
+            let (population, order) = (&self.population, &self.order);
+            let mut fill = |first: usize, dst: &mut [f32]| population.write_teams(g, order, first, dst);
+            self.session.evaluate_with(2 * k, &mut fill, &self.failed, self.kind, &mut self.outcomes)?;
         }
-        let nw = pop.n_weights;
-        for j in 0..self.n_rovers {
-            let best = pop.fittest(j);
-            self.champion[j * nw..(j + 1) * nw].copy_from_slice(pop.policy(best, j));
+        let n = self.n_rovers;
+        let mut c_sum = 0u64;
+        for (m, team) in self.outcomes.chunks_exact(n).enumerate() {
+            for (j, outcome) in team.iter().enumerate() {
+                self.fitness[j][self.order[j][m]] = outcome.reward(self.kind);
+                self.calls_to_g += outcome.g_calls as u64;
+                self.g_computed += outcome.g_computed as u64;
+                c_sum += outcome.c as u64;
+            }
+        }
+        let nw = self.population.n_weights;
+        for j in 0..n {
+            let fitness = &self.fitness[j];
+            let best = (0..2 * k).fold(0, |b, m| if fitness[m] > fitness[b] { m } else { b });
+            self.population.write_member(g, j, best, &mut self.champion[j * nw..(j + 1) * nw]);
         }
         self.session.evaluate(&self.champion, &self.failed, RewardKind::G, &mut self.champion_out)?;
         let performance = self.champion_out[0].g as f64;
-        pop.select(
-            &mut stream_rng(self.seed, Stream::Selection, g as u64),
-            self.params.epsilon,
-            &mut self.scratch,
-            &mut self.order,
-        );
+        let mut rng = stream_rng(self.seed, Stream::Selection, g as u64);
+        let survivors: Vec<Vec<usize>> =
+            self.fitness.iter().map(|f| select(f, k, self.params.epsilon, &mut rng)).collect();
+        self.population.advance(g, &survivors);
         self.generation += 1;
         Ok(GenerationStats {
             generation: g,

@@ -16,6 +16,11 @@ pub trait Backend: Send + Sync {
     fn name(&self) -> String;
 }
 
+/// Writes teams `first..first + dst.len() / team_len` of a batch into `dst`. It may be called
+/// more than once for the same teams (a batch resent after an evaluator died) and must then
+/// write the same numbers.
+pub type Fill<'a> = dyn FnMut(usize, &mut [f32]) + 'a;
+
 /// Evaluates batches of teams in one world.
 pub trait Session: Send {
     /// Evaluates `weights` (`teams x n_rovers x n_weights`) into `out` (`teams x n_rovers`).
@@ -26,6 +31,24 @@ pub trait Session: Send {
         kind: RewardKind,
         out: &mut [AgentOutcome],
     ) -> anyhow::Result<()>;
+
+    /// Evaluates `teams` teams that `fill` writes straight into the memory evaluation reads
+    /// (a loaned shared-memory sample for evaluator processes), with no staging copy.
+    fn evaluate_with(
+        &mut self,
+        teams: usize,
+        fill: &mut Fill<'_>,
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        let mut buffer = vec![0.0; teams * self.team_len()];
+        fill(0, &mut buffer);
+        self.evaluate(&buffer, failed, kind, out)
+    }
+
+    /// Numbers in one team's weight block.
+    fn team_len(&self) -> usize;
 
     /// The world this session evaluates in.
     fn world(&self) -> &stepstone_evaluator::World;
@@ -58,10 +81,10 @@ impl Default for InProcess {
 
 impl Backend for InProcess {
     fn open(&self, domain: &Domain, world_seed: u64) -> anyhow::Result<Box<dyn Session>> {
-        Ok(Box::new(InProcessSession {
-            evaluator: Evaluator::for_seed(domain, world_seed),
-            parallel: self.parallel_teams,
-        }))
+        let evaluator = Evaluator::for_seed(domain, world_seed)
+            .with_kernel(self.kernel)
+            .ok_or_else(|| anyhow::anyhow!("kernel `{}` does not run on this CPU", self.kernel.name()))?;
+        Ok(Box::new(InProcessSession { evaluator, parallel: self.parallel_teams, buffer: Vec::new() }))
     }
 
     fn name(&self) -> String {
@@ -72,6 +95,8 @@ impl Backend for InProcess {
 struct InProcessSession {
     evaluator: Evaluator,
     parallel: bool,
+    /// Where `evaluate_with` has the teams written; reused.
+    buffer: Vec<f32>,
 }
 
 impl Session for InProcessSession {
@@ -98,6 +123,26 @@ impl Session for InProcessSession {
             |evaluator, (teams, agents)| evaluator.evaluate(&Batch { weights: teams, failed, kind }, agents),
         )?;
         Ok(())
+    }
+
+    fn evaluate_with(
+        &mut self,
+        teams: usize,
+        fill: &mut Fill<'_>,
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        let mut buffer = std::mem::take(&mut self.buffer);
+        buffer.resize(teams * self.evaluator.team_len(), 0.0);
+        fill(0, &mut buffer);
+        let result = self.evaluate(&buffer, failed, kind, out);
+        self.buffer = buffer;
+        result
+    }
+
+    fn team_len(&self) -> usize {
+        self.evaluator.team_len()
     }
 
     fn world(&self) -> &stepstone_evaluator::World {

@@ -30,7 +30,7 @@ use stepstone_shared::wire::{
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
-use crate::eval::{Backend, Session};
+use crate::eval::{Backend, Fill, Session};
 
 /// How to run the evaluator processes.
 #[derive(Clone, Debug)]
@@ -555,10 +555,10 @@ impl PoolSession {
         Ok(())
     }
 
-    /// Sends one part and returns its batch id.
+    /// Sends one part, written by `fill`, and returns its batch id.
     fn submit(
         &self,
-        weights: &[f32],
+        fill: &mut Fill<'_>,
         failed: &[bool],
         kind: RewardKind,
         team_start: usize,
@@ -599,8 +599,10 @@ impl PoolSession {
             *state.evaluators.entry(target).or_insert(0) += 1;
         }
         let n = self.domain.n_rovers();
-        let mut sample =
-            shared.batches.loan_slice_uninit(weights.len() + n).map_err(|e| anyhow!("loan batch sample: {e:?}"))?;
+        let team_len = n * self.domain.n_weights();
+        let sample =
+            shared.batches.loan_slice_uninit(teams * team_len + n).map_err(|e| anyhow!("loan batch sample: {e:?}"))?;
+        let mut sample = sample.write_from_fn(|_| 0.0);
         *sample.user_header_mut() = BatchHeader {
             magic: MAGIC,
             version: VERSION,
@@ -615,15 +617,12 @@ impl PoolSession {
             reward_kind: kind.code(),
             reserved: 0,
         };
-        // The team block goes straight into the loaned shared-memory sample.
-        let payload = sample.payload_mut();
-        for (slot, &w) in
-            payload.iter_mut().zip(weights.iter().chain(failed.iter().map(|&f| if f { &1.0f32 } else { &0.0f32 })))
-        {
-            slot.write(w);
+        // The teams are written straight into the loaned shared-memory sample.
+        let (teams_part, flags) = sample.payload_mut().split_at_mut(teams * team_len);
+        fill(team_start, teams_part);
+        for (flag, &f) in flags.iter_mut().zip(failed) {
+            *flag = if f { 1.0 } else { 0.0 };
         }
-        // SAFETY: every element was written in the loop above (weights, then one flag per rover).
-        let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| anyhow!("send batch: {e:?}"))?;
         let _ = shared.wake.notify();
         shared.send_ns.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
@@ -640,28 +639,40 @@ impl Session for PoolSession {
         kind: RewardKind,
         out: &mut [AgentOutcome],
     ) -> anyhow::Result<()> {
-        let n = self.domain.n_rovers();
-        let team_len = n * self.domain.n_weights();
-        if weights.len() % team_len != 0 || out.len() != weights.len() / team_len * n || failed.len() != n {
+        let team_len = self.team_len();
+        if weights.len() % team_len != 0 {
             bail!("batch shape does not match the domain");
         }
         if let Some(k) = weights.iter().position(|w| !w.is_finite()) {
             bail!("weights: number {k} is not finite");
         }
         let teams = weights.len() / team_len;
+        let mut copy = |first: usize, dst: &mut [f32]| {
+            dst.copy_from_slice(&weights[first * team_len..first * team_len + dst.len()])
+        };
+        self.evaluate_with(teams, &mut copy, failed, kind, out)
+    }
+
+    fn evaluate_with(
+        &mut self,
+        teams: usize,
+        fill: &mut Fill<'_>,
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        let n = self.domain.n_rovers();
+        let team_len = self.team_len();
+        if out.len() != teams * n || failed.len() != n {
+            bail!("batch shape does not match the domain");
+        }
         // Parts no bigger than a sample, aligned to the kernel's lane groups.
         let lanes = stepstone_evaluator::kernel::LANES;
         let per_part = ((self.shared.options.sizing.max_batch_floats - n) / team_len / lanes * lanes).max(1);
         let parts: Vec<(usize, usize)> = (0..teams).step_by(per_part).map(|s| (s, per_part.min(teams - s))).collect();
         let mut ids: Vec<u64> = Vec::with_capacity(parts.len());
         for &(start, count) in &parts {
-            ids.push(self.submit(
-                &weights[start * team_len..(start + count) * team_len],
-                failed,
-                kind,
-                start,
-                count,
-            )?);
+            ids.push(self.submit(fill, failed, kind, start, count)?);
         }
         let mut remaining = parts.len();
         let mut done = vec![false; parts.len()];
@@ -724,11 +735,14 @@ impl Session for PoolSession {
             }
             for k in resend {
                 let (start, count) = parts[k];
-                ids[k] =
-                    self.submit(&weights[start * team_len..(start + count) * team_len], failed, kind, start, count)?;
+                ids[k] = self.submit(fill, failed, kind, start, count)?;
             }
         }
         Ok(())
+    }
+
+    fn team_len(&self) -> usize {
+        self.domain.n_rovers() * self.domain.n_weights()
     }
 
     fn world(&self) -> &World {

@@ -4,7 +4,7 @@
 use std::sync::{Arc, Mutex};
 
 use rand::SeedableRng;
-use stepstone::ccea::{CceaParams, FailurePlan, Population, Trial, failing_rovers};
+use stepstone::ccea::{CceaParams, FailurePlan, Population, Trial, failing_rovers, select};
 use stepstone::eval::Session;
 use stepstone_evaluator::{Trajectory, World};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
@@ -41,6 +41,10 @@ impl Session for Recording {
         Ok(())
     }
 
+    fn team_len(&self) -> usize {
+        self.world.n_rovers() * self.n_weights
+    }
+
     fn world(&self) -> &World {
         &self.world
     }
@@ -71,7 +75,8 @@ fn every_policy_is_evaluated_exactly_once_per_generation() {
     let calls: Calls = Arc::default();
     let mut t = trial(&params, None, &calls);
     let (n, nw, k) = (4, domain().n_weights(), 5);
-    for _ in 0..3 {
+    for g in 0..3u32 {
+        let before = t.population.clone();
         t.step().unwrap();
         let (batch, _, kind) = {
             let calls = calls.lock().unwrap();
@@ -79,15 +84,22 @@ fn every_policy_is_evaluated_exactly_once_per_generation() {
         };
         assert_eq!(kind, RewardKind::Dpp);
         assert_eq!(batch.len(), 2 * k * n * nw, "2k teams of n rovers");
-        // Survivors (rows 0..k) plus their offspring are what was evaluated, pool by pool.
         for j in 0..n {
             let evaluated: Vec<Vec<u32>> =
                 (0..2 * k).map(|m| bits(&batch[(m * n + j) * nw..(m * n + j + 1) * nw])).collect();
-            let unique: std::collections::BTreeSet<_> = evaluated.iter().cloned().collect();
-            assert_eq!(unique.len(), 2 * k, "pool {j}: a policy was evaluated twice");
-            let survivors: Vec<Vec<u32>> = (0..k).map(|m| bits(t.population.policy(m, j))).collect();
-            for s in &survivors {
-                assert!(evaluated.contains(s), "a survivor was not among the evaluated");
+            let mut expected: Vec<Vec<u32>> = (0..2 * k)
+                .map(|member| {
+                    let mut w = vec![0.0; nw];
+                    before.write_member(g, j, member, &mut w);
+                    bits(&w)
+                })
+                .collect();
+            let mut got = evaluated.clone();
+            got.sort();
+            expected.sort();
+            assert_eq!(got, expected, "pool {j}: the 2k parents and offspring, each once");
+            for m in 0..k {
+                assert!(evaluated.contains(&bits(t.population.parent(m, j))), "a survivor was not among the evaluated");
             }
         }
     }
@@ -99,60 +111,58 @@ fn every_policy_is_evaluated_exactly_once_per_generation() {
 }
 
 #[test]
+fn children_are_written_the_same_every_time() {
+    let pop = Population::random(3, 4, 24, 5, 0.1, 1.0);
+    for member in 0..10 {
+        let (mut a, mut b) = (vec![0.0; 24], vec![1.0; 24]);
+        pop.write_member(7, 2, member, &mut a);
+        pop.write_member(7, 2, member, &mut b);
+        assert_eq!(bits(&a), bits(&b));
+    }
+    // Different generations mutate differently.
+    let (mut a, mut b) = (vec![0.0; 24], vec![0.0; 24]);
+    let pop = Population::random(3, 4, 24, 5, 1.0, 1.0);
+    pop.write_member(1, 0, 7, &mut a);
+    pop.write_member(2, 0, 7, &mut b);
+    assert_ne!(bits(&a), bits(&b));
+}
+
+#[test]
 fn greedy_selection_keeps_the_fittest_and_epsilon_explores() {
-    let (n, nw, k) = (3, 5, 10);
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
-    let mut pop = Population::random(3, n, nw, k);
-    // Fitness of row m is m: the greedy survivors are rows 19..10.
-    for m in 0..2 * k {
-        for j in 0..n {
-            pop.fitness[m * n + j] = m as f32;
-            pop.weights[(m * n + j) * nw] = m as f32;
-        }
-    }
-    let (mut scratch, mut order) = (Vec::new(), Vec::new());
-    pop.clone().select(&mut rng, 0.0, &mut scratch, &mut order);
-    let mut greedy = pop.clone();
-    greedy.select(&mut rng, 0.0, &mut scratch, &mut order);
-    for j in 0..n {
-        let kept: Vec<f32> = (0..k).map(|m| greedy.policy(m, j)[0]).collect();
-        assert_eq!(kept, (10..20).rev().map(|m| m as f32).collect::<Vec<_>>(), "pool {j}");
-    }
-    // With epsilon = 0.1, about 10% of the picks are random; count how often a pick is not the
-    // fittest remaining over many selections.
+    let fitness: Vec<f32> = (0..20).map(|m| m as f32).collect();
+    assert_eq!(select(&fitness, 10, 0.0, &mut rng), (10..20).rev().collect::<Vec<_>>());
+    // Ties go to the lowest member.
+    assert_eq!(select(&[1.0, 3.0, 3.0, 0.0], 2, 0.0, &mut rng), vec![1, 2]);
+    // With epsilon = 0.1, about 10% of the picks are random: count picks that are not the
+    // fittest remaining.
     let (mut random_picks, mut picks) = (0, 0);
-    for _ in 0..400 {
-        let mut p = pop.clone();
-        p.select(&mut rng, 0.1, &mut scratch, &mut order);
-        for j in 0..n {
-            let mut remaining: Vec<f32> = (0..20).map(|m| m as f32).collect();
-            for m in 0..k {
-                let v = p.policy(m, j)[0];
-                let best = remaining.iter().copied().fold(f32::MIN, f32::max);
-                // A random pick can still hit the fittest (1 in |remaining|).
-                if v != best {
-                    random_picks += 1;
-                }
-                remaining.retain(|&r| r != v);
-                picks += 1;
+    for _ in 0..2000 {
+        let chosen = select(&fitness, 10, 0.1, &mut rng);
+        let mut remaining: Vec<usize> = (0..20).collect();
+        for m in chosen {
+            if m != *remaining.iter().max().unwrap() {
+                random_picks += 1;
             }
+            remaining.retain(|&r| r != m);
+            picks += 1;
         }
     }
     let rate = random_picks as f64 / picks as f64;
     // Expected: 0.1 x (1 - 1/|remaining|), about 0.093 averaged over the picks.
-    assert!((0.075..0.11).contains(&rate), "non-greedy pick rate {rate}");
+    assert!((0.08..0.105).contains(&rate), "non-greedy pick rate {rate}");
 }
 
 #[test]
 fn mutation_perturbs_about_one_weight_in_ten() {
     let (n, nw, k) = (12, 101, 15);
-    let mut pop = Population::random(5, n, nw, k);
-    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(2);
-    pop.mutate(&mut rng, 0.1, 1.0);
+    let pop = Population::random(5, n, nw, k, 0.1, 1.0);
     let (mut changed, mut total) = (0, 0);
+    let mut child = vec![0.0; nw];
     for m in 0..k {
         for j in 0..n {
-            for (a, b) in pop.policy(m, j).iter().zip(pop.policy(k + m, j)) {
+            pop.write_member(0, j, k + m, &mut child);
+            for (a, b) in pop.parent(m, j).iter().zip(&child) {
                 total += 1;
                 if a != b {
                     changed += 1;
@@ -163,11 +173,9 @@ fn mutation_perturbs_about_one_weight_in_ten() {
     let rate = changed as f64 / total as f64;
     // 18180 weights: the standard deviation of the rate is about 0.0022.
     assert!((0.093..0.107).contains(&rate), "mutation rate {rate}");
-    // Parents are untouched by mutation.
-    let fresh = Population::random(5, n, nw, k);
-    for m in 0..k {
-        assert_eq!(pop.policy(m, 0), fresh.policy(m, 0));
-    }
+    // A parent is written as it is.
+    pop.write_member(0, 3, 2, &mut child);
+    assert_eq!(bits(&child), bits(pop.parent(2, 3)));
 }
 
 #[test]
