@@ -26,10 +26,49 @@ pub enum Command {
     Presets,
     /// Team evaluations per second of the fast path and of the scalar reference.
     Bench(BenchArgs),
+    /// Serve rewards to other optimisers over iceoryx2 (protocol: docs/protocol.md).
+    Serve(ServeArgs),
+    /// Evaluate a batch of team weights in-process and print the rewards as JSON.
+    Evaluate(EvaluateArgs),
     /// Serve as an evaluator process (what `stepstone-evaluator` does; used when that
     /// executable is not installed next to this one).
     #[command(hide = true)]
     Evaluator(EvaluatorArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// The domain, a TOML table of the rover domain [default: the standard setting].
+    #[arg(long)]
+    pub domain: Option<PathBuf>,
+    /// The world seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Evaluator processes [default: one per available CPU].
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// The service name clients connect to.
+    #[arg(long, default_value = "stepstone")]
+    pub service: String,
+    /// Do not pin evaluator processes to cores.
+    #[arg(long)]
+    pub no_pin: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvaluateArgs {
+    /// The domain TOML [default: the standard setting].
+    #[arg(long)]
+    pub domain: Option<PathBuf>,
+    /// The world seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// G, D or Dpp.
+    #[arg(long, default_value = "Dpp")]
+    pub kind: String,
+    /// Raw little-endian f32 weights, `teams x rovers x weights per policy`.
+    #[arg(long)]
+    pub weights: PathBuf,
 }
 
 #[derive(Debug, clap::Args)]

@@ -10,6 +10,8 @@ fn main() {
         Command::Run(args) => commands::run::run(args),
         Command::Bench(args) => commands::bench::run(args),
         Command::Evaluator(args) => commands::evaluator(args),
+        Command::Serve(args) => commands::serve::run(args),
+        Command::Evaluate(args) => commands::evaluate(args),
         Command::Presets => {
             let lines: Vec<String> = stepstone::experiment::PRESETS
                 .iter()

@@ -283,6 +283,8 @@ mod tests {
         assert_eq!((std::mem::size_of::<WorldHeader>(), std::mem::align_of::<WorldHeader>()), (32, 8));
         assert_eq!((std::mem::size_of::<ResultHeader>(), std::mem::align_of::<ResultHeader>()), (32, 8));
         assert_eq!((std::mem::size_of::<AgentOutcome>(), std::mem::align_of::<AgentOutcome>()), (24, 4));
+        assert_eq!((std::mem::size_of::<RequestHeader>(), std::mem::align_of::<RequestHeader>()), (40, 8));
+        assert_eq!((std::mem::size_of::<ResponseHeader>(), std::mem::align_of::<ResponseHeader>()), (48, 8));
         // SAFETY: type_name is safe to call; it is unsafe only to discourage implementing it by hand.
         unsafe {
             assert_eq!(BatchHeader::type_name(), "stepstone.BatchHeader.v1");
@@ -302,4 +304,51 @@ mod tests {
         assert_ne!(ServiceNames::new("a").unwrap().prefix(), ServiceNames::new("b").unwrap().prefix());
         assert!(ServiceNames::new("x").unwrap().config().is_ok());
     }
+}
+
+// The fitness service of `stepstone serve` (see docs/protocol.md): clients in any language
+// send requests and receive responses. It uses `ipc::Service`, the flavour other language
+// bindings speak.
+
+/// A client's request: `team_count x agents_per_team x weights_per_agent` weights follow.
+/// `team_count = 0` is a hello: the response carries the server's shape and process id.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("stepstone.RequestHeader.v1")]
+pub struct RequestHeader {
+    pub magic: u32,
+    pub version: u32,
+    /// Chosen by the client, unique among clients (e.g. pid and a random number).
+    pub client_id: u64,
+    /// Increasing per client; the response carries it back.
+    pub request_id: u64,
+    pub team_count: u32,
+    pub agents_per_team: u32,
+    pub weights_per_agent: u32,
+    /// [`crate::RewardKind::code`]: 0 G, 1 D (and G), 2 D++ (and D and G).
+    pub reward_kind: u32,
+}
+
+/// The server's answer: `team_count x agents_per_team` [`AgentOutcome`]s follow when
+/// `status` is 0.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("stepstone.ResponseHeader.v1")]
+pub struct ResponseHeader {
+    pub magic: u32,
+    pub version: u32,
+    pub client_id: u64,
+    pub request_id: u64,
+    /// 0 for success, else a [`WireError`] code.
+    pub status: u32,
+    pub team_count: u32,
+    pub agents_per_team: u32,
+    pub weights_per_agent: u32,
+    pub server_pid: u32,
+    pub reserved: u32,
+}
+
+/// Service names of a fitness service.
+pub fn serve_names(base: &str) -> Result<ServiceNames, String> {
+    ServiceNames::new(base)
 }

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod run;
 pub mod score;
+pub mod serve;
 
 use stepstone_evaluator::Kernel;
 
@@ -36,4 +37,40 @@ pub fn evaluator(args: &crate::cli::EvaluatorArgs) -> Result<(), Failure> {
         },
     };
     stepstone_evaluator::server::serve(&options).map_err(Failure::Runtime)
+}
+
+/// The domain of `--domain FILE`, or the standard setting.
+pub fn domain_arg(path: Option<&std::path::Path>) -> Result<stepstone_shared::Domain, Failure> {
+    match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| Failure::input(format!("{}: {e}", path.display())))?;
+            stepstone_shared::Domain::from_toml(&text).map_err(|e| Failure::input(format!("{}: {e}", path.display())))
+        }
+        None => stepstone_shared::DomainConfig { coupling: Some(3), ..Default::default() }
+            .validate()
+            .map_err(|e| Failure::input(e.to_string())),
+    }
+}
+
+/// `stepstone evaluate`: in-process rewards of a weight file, as JSON.
+pub fn evaluate(args: &crate::cli::EvaluateArgs) -> Result<(), Failure> {
+    let domain = domain_arg(args.domain.as_deref())?;
+    let kind = stepstone_shared::RewardKind::from_name(&args.kind)
+        .ok_or_else(|| Failure::input(format!("--kind: unknown reward `{}` (G, D, Dpp)", args.kind)))?;
+    let bytes = std::fs::read(&args.weights).map_err(|e| Failure::input(format!("{}: {e}", args.weights.display())))?;
+    if bytes.len() % 4 != 0 {
+        return Err(Failure::input(format!("{}: not a whole number of f32 values", args.weights.display())));
+    }
+    let weights: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let mut evaluator = stepstone_evaluator::Evaluator::for_seed(&domain, args.seed);
+    let failed = vec![false; domain.n_rovers()];
+    let batch = stepstone_evaluator::Batch { weights: &weights, failed: &failed, kind };
+    let teams = weights.len() / evaluator.team_len().max(1);
+    let mut out = vec![stepstone_shared::AgentOutcome::default(); teams * domain.n_rovers()];
+    evaluator.evaluate(&batch, &mut out).map_err(|e| Failure::input(format!("{}: {e}", args.weights.display())))?;
+    let rows: Vec<serde_json::Value> = out
+        .iter()
+        .map(|o| serde_json::json!({"G": o.g, "D": o.d, "Dpp": o.dpp, "c": o.c, "g_calls": o.g_calls}))
+        .collect();
+    crate::output::print_line(&serde_json::to_string(&rows).map_err(|e| Failure::runtime(e.to_string()))?)
 }

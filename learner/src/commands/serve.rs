@@ -1,0 +1,185 @@
+//! `stepstone serve`: a long-lived fitness service for other optimisers (protocol in
+//! `docs/protocol.md`). Requests come in over iceoryx2 from any number of clients; each is
+//! evaluated by a pool of pinned evaluator processes and answered, in the order it arrived.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use stepstone_shared::wire::{MAGIC, RequestHeader, ResponseHeader, ServiceNames, VERSION, WireError};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+use crate::cli::ServeArgs;
+use crate::eval::Backend;
+use crate::failure::Failure;
+use crate::ipc::{PoolOptions, ProcessPool};
+
+/// Most clients one service takes at once.
+pub const MAX_CLIENTS: usize = 32;
+/// Requests that may wait, over all clients.
+pub const QUEUE: usize = 64;
+/// Largest request in teams.
+pub const MAX_TEAMS: usize = 100_000;
+
+#[allow(clippy::print_stderr)]
+fn log(message: &str) {
+    eprintln!("stepstone serve: {message}");
+}
+
+pub fn run(args: &ServeArgs) -> Result<(), Failure> {
+    let domain = super::domain_arg(args.domain.as_deref())?;
+    let names = ServiceNames::new(&args.service).map_err(|e| Failure::input(format!("--service: {e}")))?;
+    if args.workers == Some(0) {
+        return Err(Failure::input("--workers: must be at least 1"));
+    }
+    let workers = args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let mut options = PoolOptions::new(workers);
+    options.pin = !args.no_pin;
+    let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    let mut session = pool.open(&domain, args.seed).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    serve(&names, &domain, args.seed, &mut |weights, kind, out| session.evaluate(weights, &vec![false; domain.n_rovers()], kind, out))
+        .map_err(Failure::Runtime)
+}
+
+type Evaluate<'a> = dyn FnMut(&[f32], RewardKind, &mut [AgentOutcome]) -> anyhow::Result<()> + 'a;
+
+/// The service loop; returns on SIGINT or SIGTERM.
+pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Evaluate<'_>) -> Result<(), String> {
+    let config = names.config()?;
+    let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| format!("node: {e:?}"))?;
+    let name = |what: &str| -> Result<ServiceName, String> {
+        names.name(what).as_str().try_into().map_err(|e| format!("service name: {e:?}"))
+    };
+    let requests = node
+        .service_builder(&name("requests")?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<RequestHeader>()
+        .max_publishers(MAX_CLIENTS)
+        .max_subscribers(2)
+        .max_nodes(MAX_CLIENTS + 2)
+        .subscriber_max_buffer_size(QUEUE)
+        .history_size(0)
+        .open_or_create()
+        .map_err(|e| format!("{}: {e:?}", names.name("requests")))?;
+    let responses = node
+        .service_builder(&name("responses")?)
+        .publish_subscribe::<[AgentOutcome]>()
+        .user_header::<ResponseHeader>()
+        .max_publishers(2)
+        .max_subscribers(MAX_CLIENTS)
+        .max_nodes(MAX_CLIENTS + 2)
+        .subscriber_max_buffer_size(QUEUE)
+        .history_size(0)
+        .open_or_create()
+        .map_err(|e| format!("{}: {e:?}", names.name("responses")))?;
+    let event = |what: &str| -> Result<_, String> {
+        node.service_builder(&name(what)?)
+            .event()
+            .max_notifiers(MAX_CLIENTS + 2)
+            .max_listeners(MAX_CLIENTS + 2)
+            .max_nodes(MAX_CLIENTS + 2)
+            .open_or_create()
+            .map_err(|e| format!("{}: {e:?}", names.name(what)))
+    };
+    let request_ready = event("request-ready")?;
+    let response_ready = event("response-ready")?;
+    let inbox = requests.subscriber_builder().create().map_err(|e| format!("request subscriber: {e:?}"))?;
+    let outbox = responses
+        .publisher_builder()
+        .initial_max_slice_len(1024)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(|e| format!("response publisher: {e:?}"))?;
+    let wake = request_ready.listener_builder().create().map_err(|e| format!("listener: {e:?}"))?;
+    let notify = response_ready.notifier_builder().create().map_err(|e| format!("notifier: {e:?}"))?;
+    let (n, nw) = (domain.n_rovers(), domain.n_weights());
+    log(&format!(
+        "serving `{}` (pid {}): {n} rovers x {nw} weights per team, {} POIs, requirements {:?}, world seed {seed}",
+        names.base,
+        std::process::id(),
+        domain.n_pois,
+        domain.reward.requirements
+    ));
+    let mut outcomes: Vec<AgentOutcome> = Vec::new();
+    let mut last_cleanup = Instant::now();
+    loop {
+        if node.wait(Duration::ZERO).is_err() {
+            log("stopping");
+            return Ok(());
+        }
+        let _ = wake.timed_wait(|_| {}, Duration::from_millis(200));
+        let _ = wake.try_wait(|_| {});
+        while let Ok(Some(sample)) = inbox.receive() {
+            let h = *sample.user_header();
+            let verdict = check(&h, sample.payload(), n, nw);
+            let mut response = ResponseHeader {
+                magic: MAGIC,
+                version: VERSION,
+                client_id: h.client_id,
+                request_id: h.request_id,
+                status: 0,
+                team_count: h.team_count,
+                agents_per_team: n as u32,
+                weights_per_agent: nw as u32,
+                server_pid: std::process::id(),
+                reserved: 0,
+            };
+            let agents = match verdict {
+                Ok(Some(kind)) => {
+                    let teams = h.team_count as usize;
+                    outcomes.clear();
+                    outcomes.resize(teams * n, AgentOutcome::default());
+                    match evaluate(sample.payload(), kind, &mut outcomes) {
+                        Ok(()) => teams * n,
+                        Err(e) => {
+                            log(&format!("request {} of client {:x}: {e:#}", h.request_id, h.client_id));
+                            response.status = WireError::Unknown as u32;
+                            0
+                        }
+                    }
+                }
+                Ok(None) => 0, // hello
+                Err(e) => {
+                    log(&format!("request {} of client {:x}: rejected: {e}", h.request_id, h.client_id));
+                    response.status = e as u32;
+                    response.team_count = 0;
+                    0
+                }
+            };
+            let sample = outbox.loan_slice_uninit(agents).map_err(|e| format!("loan response: {e:?}"))?;
+            let mut sample = sample.write_from_slice(&outcomes[..agents]);
+            *sample.user_header_mut() = response;
+            sample.send().map_err(|e| format!("send response: {e:?}"))?;
+            let _ = notify.notify();
+        }
+        if last_cleanup.elapsed() > Duration::from_secs(1) {
+            // Dead clients leave nothing behind.
+            last_cleanup = Instant::now();
+            node.try_cleanup_dead_nodes();
+        }
+    }
+}
+
+/// Checks a request: `Ok(None)` for a hello.
+fn check(h: &RequestHeader, payload: &[f32], n: usize, nw: usize) -> Result<Option<RewardKind>, WireError> {
+    if h.magic != MAGIC {
+        return Err(WireError::BadMagic);
+    }
+    if h.version != VERSION {
+        return Err(WireError::BadVersion);
+    }
+    if h.team_count == 0 {
+        return Ok(None);
+    }
+    let kind = RewardKind::from_code(h.reward_kind).ok_or(WireError::BadKind)?;
+    if h.agents_per_team as usize != n || h.weights_per_agent as usize != nw || h.team_count as usize > MAX_TEAMS {
+        return Err(WireError::WrongShape);
+    }
+    if payload.len() != h.team_count as usize * n * nw {
+        return Err(WireError::BadSize);
+    }
+    if payload.iter().any(|w| !w.is_finite()) {
+        return Err(WireError::NonFinite);
+    }
+    Ok(Some(kind))
+}

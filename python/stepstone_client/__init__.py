@@ -1,0 +1,256 @@
+"""Client of `stepstone serve`: send team weights, get G, D and D++ rewards back.
+
+The protocol (service names, types, header fields, error codes) is in docs/protocol.md of
+the stepstone repository. Example::
+
+    import numpy as np
+    from stepstone_client import Client
+
+    with Client("stepstone") as client:
+        weights = np.random.randn(30, client.agents, client.weights_per_agent).astype(np.float32)
+        r = client.evaluate(weights)          # D++ (and D and G)
+        r["Dpp"].shape                        # (30, agents)
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import random
+import time
+from typing import Dict, Optional
+
+import iceoryx2 as iox2
+import numpy as np
+
+__all__ = ["Client", "StepstoneError", "ServerGone", "RequestRejected"]
+
+MAGIC = 0x5354_5053
+VERSION = 1
+REWARD_CODES = {"G": 0, "D": 1, "Dpp": 2}
+ERRORS = {
+    1: "wrong magic number (not a stepstone sample)",
+    2: "protocol version mismatch",
+    3: "payload size does not match the header's team, agent and weight counts",
+    4: "a weight is NaN or infinite",
+    5: "unknown world",
+    6: "unknown reward kind",
+    7: "the request does not fit the server's domain (rovers or weights per policy)",
+    0: "the server failed to evaluate the request",
+}
+
+
+class RequestHeader(ctypes.Structure):
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("version", ctypes.c_uint32),
+        ("client_id", ctypes.c_uint64),
+        ("request_id", ctypes.c_uint64),
+        ("team_count", ctypes.c_uint32),
+        ("agents_per_team", ctypes.c_uint32),
+        ("weights_per_agent", ctypes.c_uint32),
+        ("reward_kind", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "stepstone.RequestHeader.v1"
+
+
+class ResponseHeader(ctypes.Structure):
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("version", ctypes.c_uint32),
+        ("client_id", ctypes.c_uint64),
+        ("request_id", ctypes.c_uint64),
+        ("status", ctypes.c_uint32),
+        ("team_count", ctypes.c_uint32),
+        ("agents_per_team", ctypes.c_uint32),
+        ("weights_per_agent", ctypes.c_uint32),
+        ("server_pid", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "stepstone.ResponseHeader.v1"
+
+
+class AgentOutcome(ctypes.Structure):
+    _fields_ = [
+        ("g", ctypes.c_float),
+        ("d", ctypes.c_float),
+        ("dpp", ctypes.c_float),
+        ("c", ctypes.c_uint32),
+        ("g_calls", ctypes.c_uint32),
+        ("g_computed", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "stepstone.AgentOutcome.v1"
+
+
+OUTCOME_DTYPE = np.dtype(
+    [("g", "<f4"), ("d", "<f4"), ("dpp", "<f4"), ("c", "<u4"), ("g_calls", "<u4"), ("g_computed", "<u4")]
+)
+assert ctypes.sizeof(RequestHeader) == 40 and ctypes.sizeof(ResponseHeader) == 48
+assert ctypes.sizeof(AgentOutcome) == 24 == OUTCOME_DTYPE.itemsize
+
+
+class StepstoneError(RuntimeError):
+    """Base class of the client's errors."""
+
+
+class ServerGone(StepstoneError):
+    """The server is not there, or died while a request was waiting."""
+
+
+class RequestRejected(StepstoneError):
+    """The server answered a request with an error."""
+
+    def __init__(self, code: int, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+        return state not in ("Z", "X")
+    except (OSError, IndexError):
+        return False
+
+
+class Client:
+    """A connection to the fitness service `service` (the `--service` of `stepstone serve`).
+
+    `timeout` bounds how long one request may wait for its answer; a server that dies is
+    noticed within about 100 ms.
+    """
+
+    def __init__(self, service: str = "stepstone", timeout: float = 30.0, max_teams: int = 4096):
+        self.service = service
+        self.timeout = timeout
+        self.client_id = (os.getpid() << 32) | random.getrandbits(32)
+        self._next_request = 1
+        config = iox2.config.default()
+        config.global_cfg.prefix = iox2.FileName.new(f"stepstone_{service}_")
+        self._node = iox2.NodeBuilder.new().config(config).create(iox2.ServiceType.Ipc)
+
+        def name(what: str):
+            return iox2.ServiceName.new(f"stepstone/{service}/{what}")
+
+        try:
+            requests = (
+                self._node.service_builder(name("requests"))
+                .publish_subscribe(iox2.Slice[ctypes.c_float])
+                .user_header(RequestHeader)
+                .open()
+            )
+            responses = (
+                self._node.service_builder(name("responses"))
+                .publish_subscribe(iox2.Slice[AgentOutcome])
+                .user_header(ResponseHeader)
+                .open()
+            )
+            request_ready = self._node.service_builder(name("request-ready")).event().open()
+            response_ready = self._node.service_builder(name("response-ready")).event().open()
+        except Exception as e:  # the binding raises its own error types
+            raise ServerGone(f"no stepstone service `{service}` is running ({e})") from None
+        self._publisher = requests.publisher_builder().initial_max_slice_len(1024).allocation_strategy(
+            iox2.AllocationStrategy.PowerOfTwo
+        ).create()
+        self._subscriber = responses.subscriber_builder().create()
+        self._notifier = request_ready.notifier_builder().create()
+        self._listener = response_ready.listener_builder().create()
+        self.server_pid = 0
+        hello = self._request(np.zeros(0, dtype=np.float32), 0, 0, 0, 0)
+        self.server_pid = hello[0].server_pid
+        self.agents = hello[0].agents_per_team
+        self.weights_per_agent = hello[0].weights_per_agent
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Releases the client's ports and node (also done when the process exits)."""
+        for attr in ("_listener", "_notifier", "_subscriber", "_publisher", "_node"):
+            port = getattr(self, attr, None)
+            if port is not None and hasattr(port, "delete"):
+                port.delete()
+            setattr(self, attr, None)
+
+    def evaluate(self, weights: np.ndarray, reward: str = "Dpp") -> Dict[str, np.ndarray]:
+        """Rewards of `weights`, a `(teams, agents, weights_per_agent)` float32 array.
+
+        Returns arrays of shape `(teams, agents)`: `G`, `D`, `Dpp`, `c` (D++'s partners) and
+        `g_calls` (logical calls to G), `g_computed` (G evaluations really computed). `reward`
+        is `G`, `D` or `Dpp` (each includes the ones before it).
+        """
+        if reward not in REWARD_CODES:
+            raise ValueError(f"reward must be one of {sorted(REWARD_CODES)}, got {reward!r}")
+        weights = np.ascontiguousarray(weights, dtype=np.float32)
+        if weights.ndim != 3:
+            raise ValueError(f"weights must be (teams, agents, weights_per_agent), got shape {weights.shape}")
+        teams, agents, per_agent = weights.shape
+        header, outcomes = self._request(weights.reshape(-1), teams, agents, per_agent, REWARD_CODES[reward])
+        table = outcomes.reshape(teams, header.agents_per_team)
+        return {
+            "G": table["g"].copy(),
+            "D": table["d"].copy(),
+            "Dpp": table["dpp"].copy(),
+            "c": table["c"].copy(),
+            "g_calls": table["g_calls"].copy(),
+            "g_computed": table["g_computed"].copy(),
+        }
+
+    def _request(self, flat: np.ndarray, teams: int, agents: int, per_agent: int, kind: int):
+        request_id = self._next_request
+        self._next_request += 1
+        sample = self._publisher.loan_slice_uninit(max(flat.size, 0))
+        header = sample.user_header().contents
+        header.magic = MAGIC
+        header.version = VERSION
+        header.client_id = self.client_id
+        header.request_id = request_id
+        header.team_count = teams
+        header.agents_per_team = agents
+        header.weights_per_agent = per_agent
+        header.reward_kind = kind
+        if flat.size:
+            ctypes.memmove(sample.payload().as_ptr(), flat.ctypes.data, flat.nbytes)
+        sample = sample.assume_init()
+        sample.send()
+        self._notifier.notify()
+        deadline = time.monotonic() + self.timeout
+        while True:
+            sample = self._subscriber.receive()
+            while sample is not None:
+                h = sample.user_header().contents
+                if h.client_id == self.client_id and h.request_id == request_id:
+                    if h.magic != MAGIC:
+                        raise StepstoneError("the server answered with a wrong magic number")
+                    if h.version != VERSION:
+                        raise StepstoneError(f"protocol version mismatch: server {h.version}, client {VERSION}")
+                    if h.status != 0:
+                        raise RequestRejected(h.status, f"request rejected: {ERRORS.get(h.status, 'error ' + str(h.status))}")
+                    count = h.team_count * h.agents_per_team
+                    outcomes = np.empty(count, dtype=OUTCOME_DTYPE)
+                    if count:
+                        # Copy exactly `count` outcomes (0.10.0's memory view of a slice is too long).
+                        ctypes.memmove(outcomes.ctypes.data, sample.payload().as_ptr(), count * OUTCOME_DTYPE.itemsize)
+                    header = ResponseHeader.from_buffer_copy(h)
+                    sample.delete()
+                    return header, outcomes
+                sample.delete()
+                sample = self._subscriber.receive()
+            if self.server_pid and not _alive(self.server_pid):
+                raise ServerGone(f"the stepstone server (pid {self.server_pid}) died while request {request_id} waited")
+            if time.monotonic() > deadline:
+                raise ServerGone(f"no answer to request {request_id} within {self.timeout} s")
+            self._listener.timed_wait_all(iox2.Duration.from_millis(100)) if hasattr(self._listener, "timed_wait_all") else self._listener.timed_wait(iox2.Duration.from_millis(100))

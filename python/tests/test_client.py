@@ -1,0 +1,159 @@
+"""The Python client against a real `stepstone serve`: same rewards as in-process
+evaluation, errors for bad requests, a clear error when the server dies."""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import pytest
+
+from stepstone_client import Client, RequestRejected, ServerGone
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def stepstone_binary() -> str:
+    explicit = os.environ.get("STEPSTONE_BIN")
+    if explicit:
+        return explicit
+    for profile in ("release", "debug"):
+        path = ROOT / "target" / profile / "stepstone"
+        if path.exists():
+            return str(path)
+    raise RuntimeError("build stepstone first (cargo build --release)")
+
+
+def start_server(service: str, domain: pathlib.Path, seed: int = 3):
+    proc = subprocess.Popen(
+        [stepstone_binary(), "serve", "--service", service, "--domain", str(domain), "--seed", str(seed), "--workers", "2"],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    line = proc.stderr.readline()
+    assert "serving" in line, line
+    return proc
+
+
+DOMAIN = "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 3]\n"
+
+
+@pytest.fixture()
+def server(tmp_path):
+    domain = tmp_path / "domain.toml"
+    domain.write_text(DOMAIN)
+    service = f"py-{os.getpid()}-{time.monotonic_ns() % 100000}"
+    proc = start_server(service, domain)
+    yield service, domain, proc
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+
+
+def in_process(domain: pathlib.Path, weights: np.ndarray, seed: int = 3):
+    with tempfile.NamedTemporaryFile(suffix=".f32") as f:
+        f.write(weights.astype("<f4").tobytes())
+        f.flush()
+        out = subprocess.run(
+            [stepstone_binary(), "evaluate", "--domain", str(domain), "--seed", str(seed), "--weights", f.name],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+    return json.loads(out)
+
+
+def test_rewards_equal_in_process_evaluation(server):
+    service, domain, _ = server
+    with Client(service) as client:
+        assert (client.agents, client.weights_per_agent) == (9, 101)
+        rng = np.random.default_rng(7)
+        for teams in (1, 30, 70):
+            weights = rng.standard_normal((teams, client.agents, client.weights_per_agent)).astype(np.float32)
+            got = client.evaluate(weights)
+            expected = in_process(domain, weights)
+            assert got["Dpp"].shape == (teams, 9)
+            flat = {key: got[key].reshape(-1) for key in ("G", "D", "Dpp", "c", "g_calls")}
+            for k, row in enumerate(expected):
+                for key in ("G", "D", "Dpp", "c", "g_calls"):
+                    assert flat[key][k] == np.float32(row[key]) if key in ("G", "D", "Dpp") else flat[key][k] == row[key], (teams, k, key)
+        # G only: the same G, no D.
+        g = client.evaluate(weights, reward="G")
+        assert np.array_equal(g["G"], got["G"]) and not g["D"].any()
+
+
+def test_bad_requests_get_errors_and_the_server_keeps_serving(server):
+    service, _, proc = server
+    with Client(service) as client:
+        good = np.zeros((2, client.agents, client.weights_per_agent), dtype=np.float32)
+        bad = good.copy()
+        bad[1, 2, 3] = np.nan
+        with pytest.raises(RequestRejected, match="NaN"):
+            client.evaluate(bad)
+        with pytest.raises(RequestRejected, match="domain"):
+            client.evaluate(np.zeros((2, client.agents, 7), dtype=np.float32))
+        with pytest.raises(ValueError):
+            client.evaluate(good, reward="E")
+        assert client.evaluate(good)["G"].shape == (2, client.agents)
+    assert proc.poll() is None
+
+
+def test_many_clients_each_answered_in_order(server):
+    service, _, _ = server
+    clients = [Client(service) for _ in range(3)]
+    rng = np.random.default_rng(1)
+    batches = [rng.standard_normal((4, 9, 101)).astype(np.float32) for _ in range(3)]
+    answers = [[c.evaluate(b)["G"] for b in batches] for c in clients]
+    for a in answers[1:]:
+        for x, y in zip(a, answers[0]):
+            assert np.array_equal(x, y)
+    for c in clients:
+        c.close()
+
+
+def test_a_dead_server_fails_waiting_clients_with_a_clear_error(server):
+    service, _, proc = server
+    client = Client(service, timeout=20)
+    proc.kill()
+    proc.wait()
+    start = time.monotonic()
+    with pytest.raises(ServerGone, match="died|no answer"):
+        client.evaluate(np.zeros((3000, 9, 101), dtype=np.float32))
+    assert time.monotonic() - start < 5
+    client.close()
+
+
+def test_no_server_is_a_clear_error():
+    with pytest.raises(ServerGone, match="no stepstone service"):
+        Client(f"nobody-{os.getpid()}")
+
+
+def test_a_killed_client_leaves_nothing_behind(server):
+    service, _, _ = server
+    code = f"import sys; sys.path.insert(0, {str(ROOT / 'python')!r}); from stepstone_client import Client; c = Client({service!r}); print('up', flush=True); import time; time.sleep(60)"
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "up"
+    pid = child.pid
+    child.kill()
+    child.wait()
+    # The dead client's node is Dead until the server cleans it (within about a second).
+    import iceoryx2 as iox2
+
+    config = iox2.config.default()
+    config.global_cfg.prefix = iox2.FileName.new(f"stepstone_{service}_")
+
+    def dead_nodes():
+        return [n for n in iox2.Node.list(iox2.ServiceType.Ipc, config) if isinstance(n, iox2.NodeState.Dead)]
+
+    deadline = time.monotonic() + 10
+    while dead_nodes() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not dead_nodes(), "the dead client's resources were not cleaned"
+    # And the server still serves.
+    with Client(service) as client:
+        assert client.evaluate(np.zeros((1, 9, 101), dtype=np.float32))["G"].shape == (1, 9)
