@@ -160,6 +160,26 @@ impl Evaluator {
         self.rewards.score(pois, &self.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
     }
 
+    /// Like [`Evaluator::evaluate`], and records every team's trajectory into `trajectories`
+    /// (one per team, reusing its buffers). The same rewards, bit for bit.
+    pub fn evaluate_recording(
+        &mut self,
+        batch: &Batch<'_>,
+        out: &mut [AgentOutcome],
+        trajectories: &mut Vec<Trajectory>,
+    ) -> Result<(), BatchError> {
+        let teams = self.check(batch, out.len())?;
+        let n = self.domain.n_rovers();
+        trajectories.resize_with(teams, Trajectory::default);
+        for ((weights, agents), traj) in
+            batch.weights.chunks_exact(self.team_len()).zip(out.chunks_exact_mut(n)).zip(trajectories.iter_mut())
+        {
+            self.evaluate_team(weights, batch.failed, batch.kind, agents);
+            traj.clone_from(&self.trajectory);
+        }
+        Ok(())
+    }
+
     /// The trajectory of the last team evaluated.
     pub fn trajectory(&self) -> &Trajectory {
         &self.trajectory

@@ -261,3 +261,23 @@ pub fn end_to_end(
     }
     Ok(rows)
 }
+
+/// Team evaluations per second through the Rust client against a running `stepstone serve`,
+/// one request of `teams` teams at a time.
+pub fn client_rate(service: &str, teams: usize, budget: Duration) -> Result<f64, String> {
+    let mut client = crate::client::Client::connect(service).map_err(|e| format!("{e:#}"))?;
+    let domain = Setting::standard().domain().map_err(|e| e.to_string())?;
+    if (client.agents, client.weights_per_agent) != (domain.n_rovers(), domain.n_weights()) {
+        return Err("the server does not serve the standard setting".into());
+    }
+    let weights = random_weights(&domain, teams, 3);
+    let mut out = Vec::new();
+    client.evaluate(&weights, RewardKind::Dpp, &mut out).map_err(|e| format!("{e:#}"))?;
+    let start = Instant::now();
+    let mut done = 0;
+    while start.elapsed() < budget {
+        client.evaluate(&weights, RewardKind::Dpp, &mut out).map_err(|e| format!("{e:#}"))?;
+        done += teams;
+    }
+    Ok(done as f64 / start.elapsed().as_secs_f64())
+}

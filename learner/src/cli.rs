@@ -117,6 +117,10 @@ pub struct BenchArgs {
     /// through 1 and 2 evaluator processes, at 30 and 3000 teams per batch.
     #[arg(long)]
     pub end_to_end: bool,
+    /// Through the Rust client against the running `stepstone serve --service NAME`
+    /// (standard setting), at 30 and 3000 teams per request.
+    #[arg(long)]
+    pub client: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]

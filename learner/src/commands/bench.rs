@@ -26,6 +26,15 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
     if args.teams == 0 {
         return Err(Failure::input("--teams: must be at least 1"));
     }
+    if let Some(service) = &args.client {
+        let mut lines = vec![format!("Rust client against `{service}`, D++, standard setting")];
+        for teams in [30usize, 3000] {
+            let rate =
+                bench::client_rate(service, teams, Duration::from_secs_f64(args.seconds)).map_err(Failure::Runtime)?;
+            lines.push(format!("{teams:>6} teams per request: {rate:>10.0} teams/s"));
+        }
+        return print_line(&lines.join("\n"));
+    }
     if args.end_to_end {
         let kernel = super::kernel_arg(args.kernel.as_deref())?;
         let rows =

@@ -37,8 +37,10 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
     pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
     let mut session = pool.open(&domain, args.seed).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-    serve(&names, &domain, args.seed, &mut |weights, kind, out| session.evaluate(weights, &vec![false; domain.n_rovers()], kind, out))
-        .map_err(Failure::Runtime)
+    serve(&names, &domain, args.seed, &mut |weights, kind, out| {
+        session.evaluate(weights, &vec![false; domain.n_rovers()], kind, out)
+    })
+    .map_err(Failure::Runtime)
 }
 
 type Evaluate<'a> = dyn FnMut(&[f32], RewardKind, &mut [AgentOutcome]) -> anyhow::Result<()> + 'a;

@@ -1,0 +1,93 @@
+//! `stepstone serve` through the Rust client: in-process rewards, errors, many clients.
+
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use stepstone::client::Client;
+use stepstone::eval::{Backend, InProcess};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+fn evaluator_exe() -> std::path::PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap();
+    [dir.join("stepstone-evaluator"), dir.join("../stepstone-evaluator")].into_iter().find(|p| p.exists()).unwrap()
+}
+
+struct Server(std::process::Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        // SAFETY: a signal to our own child has no memory-safety preconditions.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+        let _ = self.0.wait();
+    }
+}
+
+fn serve(service: &str) -> Server {
+    let child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+        .args(["serve", "--service", service, "--seed", "9", "--workers", "2"])
+        .env("STEPSTONE_EVALUATOR", evaluator_exe())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    Server(child)
+}
+
+fn connect(service: &str) -> Client {
+    for _ in 0..200 {
+        if let Ok(c) = Client::connect(service) {
+            return c;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    panic!("the server did not come up");
+}
+
+#[test]
+fn served_rewards_equal_in_process_rewards_and_bad_requests_are_answered() {
+    let service = format!("rs-{}", std::process::id());
+    let _server = serve(&service);
+    let mut client = connect(&service);
+    assert_eq!((client.agents, client.weights_per_agent), (12, 101));
+    let domain = Domain::from_toml("coupling = 3").unwrap();
+    let teams = 40;
+    let weights: Vec<f32> = (0..teams * 12 * 101).map(|k| ((k * 7919 % 2003) as f32 / 1000.0) - 1.0).collect();
+    let mut served = Vec::new();
+    client.evaluate(&weights, RewardKind::Dpp, &mut served).unwrap();
+    let mut local = vec![AgentOutcome::default(); teams * 12];
+    InProcess::new().open(&domain, 9).unwrap().evaluate(&weights, &[false; 12], RewardKind::Dpp, &mut local).unwrap();
+    assert_eq!(served, local);
+    // Bad requests: an error answer each, and the server goes on.
+    let mut out = Vec::new();
+    let mut nan = weights[..12 * 101].to_vec();
+    nan[5] = f32::NAN;
+    let err = client.request(&nan, 1, 12, 101, 2, &mut out).unwrap_err().to_string();
+    assert!(err.contains("NaN"), "{err}");
+    let err = client.request(&weights[..12 * 101], 1, 12, 100, 2, &mut out).unwrap_err().to_string();
+    assert!(err.contains("domain"), "{err}");
+    let err = client.request(&weights[..12 * 101], 1, 12, 101, 9, &mut out).unwrap_err().to_string();
+    assert!(err.contains("reward kind"), "{err}");
+    let err = client.request(&weights[..12 * 101 - 1], 1, 12, 101, 2, &mut out).unwrap_err().to_string();
+    assert!(err.contains("size"), "{err}");
+    // A second client, interleaved: each gets its own answers.
+    let mut other = connect(&service);
+    let mut a = Vec::new();
+    let mut b = Vec::new();
+    other.evaluate(&weights[..2 * 12 * 101], RewardKind::G, &mut a).unwrap();
+    client.evaluate(&weights[..2 * 12 * 101], RewardKind::G, &mut b).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(a[0].g, local[0].g);
+}
+
+#[test]
+fn a_dead_server_fails_the_waiting_client_quickly() {
+    let service = format!("rsdead-{}", std::process::id());
+    let mut server = serve(&service);
+    let mut client = connect(&service);
+    server.0.kill().unwrap();
+    server.0.wait().unwrap();
+    let start = std::time::Instant::now();
+    let err = client.evaluate(&vec![0.0; 12 * 101], RewardKind::G, &mut Vec::new()).unwrap_err().to_string();
+    assert!(err.contains("died"), "{err}");
+    assert!(start.elapsed() < Duration::from_secs(3));
+}
