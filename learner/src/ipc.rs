@@ -283,6 +283,8 @@ impl ProcessPool {
             .publisher_builder()
             .initial_max_slice_len(65_536)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            // Every trial thread may (re)publish its world at once after an evaluator died.
+            .max_loaned_samples(options.sizing.queue)
             .create()
             .map_err(|e| anyhow!("world publisher: {e:?}"))?;
         let wake = links.batch_ready.notifier_builder().create().map_err(|e| anyhow!("notifier: {e:?}"))?;
@@ -541,8 +543,15 @@ struct PoolSession {
 impl PoolSession {
     fn publish_world(&self) -> anyhow::Result<()> {
         let text = self.domain.to_toml();
-        let mut sample =
-            self.shared.worlds.loan_slice_uninit(text.len()).map_err(|e| anyhow!("loan world sample: {e:?}"))?;
+        // Loans are bounded; a burst of re-publications waits its turn briefly.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let mut sample = loop {
+            match self.shared.worlds.loan_slice_uninit(text.len()) {
+                Ok(sample) => break sample,
+                Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(1)),
+                Err(e) => bail!("loan world sample: {e:?}"),
+            }
+        };
         *sample.user_header_mut() = WorldHeader {
             magic: MAGIC,
             version: VERSION,
