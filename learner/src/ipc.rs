@@ -78,7 +78,8 @@ pub struct TransportStats {
 
 #[derive(Debug)]
 enum Pending {
-    Waiting { target: u32 },
+    /// Sent to `target`; `waiter` is the trial thread to wake when it is answered.
+    Waiting { target: u32, waiter: std::thread::Thread },
     Done(Vec<AgentOutcome>),
     Lost,
     Failed(WireError),
@@ -435,18 +436,27 @@ fn dispatch(
                 }
                 Some(ResultKind::Bye) => lose_evaluator(&mut state, h.evaluator),
                 Some(kind @ (ResultKind::Outcomes | ResultKind::Error)) => {
-                    if let Some(Pending::Waiting { target }) = state.pending.get(&h.batch_id) {
-                        let target = *target;
+                    if let Some(Pending::Waiting { target, waiter }) = state.pending.get(&h.batch_id) {
+                        let (target, waiter) = (*target, waiter.clone());
                         let done = if kind == ResultKind::Outcomes {
                             Pending::Done(sample.payload().to_vec())
                         } else {
                             Pending::Failed(WireError::from_code(h.error))
                         };
                         state.pending.insert(h.batch_id, done);
+                        let was_full = state.in_flight + 1 >= shared.options.sizing.queue;
                         state.in_flight = state.in_flight.saturating_sub(1);
                         if let Some(load) = state.evaluators.get_mut(&target) {
                             *load = load.saturating_sub(1);
                         }
+                        drop(state);
+                        // Wake only the trial that waits for this batch (and senders waiting
+                        // for room, when the queue was full).
+                        waiter.unpark();
+                        if was_full {
+                            shared.changed.notify_all();
+                        }
+                        continue;
                     }
                 }
                 None => {}
@@ -468,9 +478,12 @@ fn lose_evaluator(state: &mut State, pid: u32) {
     }
     let mut lost = 0;
     for pending in state.pending.values_mut() {
-        if matches!(pending, Pending::Waiting { target } if *target == pid) {
-            *pending = Pending::Lost;
-            lost += 1;
+        if let Pending::Waiting { target, waiter } = pending {
+            if *target == pid {
+                waiter.unpark();
+                *pending = Pending::Lost;
+                lost += 1;
+            }
         }
     }
     state.in_flight = state.in_flight.saturating_sub(lost);
@@ -603,7 +616,7 @@ impl PoolSession {
         let id = shared.next_batch.fetch_add(1, Ordering::Relaxed);
         {
             let mut state = shared.lock();
-            state.pending.insert(id, Pending::Waiting { target });
+            state.pending.insert(id, Pending::Waiting { target, waiter: std::thread::current() });
             state.in_flight += 1;
             *state.evaluators.entry(target).or_insert(0) += 1;
         }
@@ -733,10 +746,10 @@ impl Session for PoolSession {
                     bail!("evaluator transport failed: {e}");
                 }
                 if resend.is_empty() && remaining > 0 {
-                    let _ = shared
-                        .changed
-                        .wait_timeout(state, Duration::from_millis(100))
-                        .unwrap_or_else(|e| e.into_inner());
+                    // The dispatcher unparks this thread when one of its batches is answered
+                    // or lost; the timeout only guards against a missed wake-up.
+                    drop(state);
+                    std::thread::park_timeout(Duration::from_millis(100));
                 }
             }
             if !resend.is_empty() {
