@@ -26,6 +26,8 @@ pub enum Command {
     Presets,
     /// Team evaluations per second of the fast path and of the scalar reference.
     Bench(BenchArgs),
+    /// Run, inspect or aggregate a sweep (a TOML grid of experiments, seeds and parameters).
+    Sweep(SweepArgs),
     /// Serve rewards to other optimisers over iceoryx2 (protocol: docs/protocol.md).
     Serve(ServeArgs),
     /// Evaluate a batch of team weights in-process and print the rewards as JSON.
@@ -34,6 +36,68 @@ pub enum Command {
     /// executable is not installed next to this one).
     #[command(hide = true)]
     Evaluator(EvaluatorArgs),
+}
+
+#[derive(Debug, clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct SweepArgs {
+    #[command(subcommand)]
+    pub action: Option<SweepAction>,
+    #[command(flatten)]
+    pub run: SweepRunArgs,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SweepRunArgs {
+    /// The sweep file; runs every trial that has no result file yet.
+    pub file: Option<PathBuf>,
+    /// The sweep's folder [default: results/sweeps/<name>].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Evaluator processes (threads with --in-process) [default: one per CPU].
+    #[arg(long)]
+    pub workers: Option<usize>,
+    #[arg(long)]
+    pub in_process: bool,
+    #[arg(long)]
+    pub no_pin: bool,
+    /// Write a Slurm job-array script instead of running, and print how to submit it.
+    #[arg(long)]
+    pub slurm: bool,
+    /// Trials per array task.
+    #[arg(long, default_value_t = 1)]
+    pub chunk: usize,
+    /// Array tasks running at once (`%` limit).
+    #[arg(long, default_value_t = 16)]
+    pub max_running: usize,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum SweepAction {
+    /// What is done and what is missing.
+    Status {
+        file: PathBuf,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Build each cell's curves, summary and plots from the trial files.
+    Aggregate {
+        file: PathBuf,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        no_plots: bool,
+    },
+    /// Run trials `index .. index + count` in-process (what a Slurm array task does).
+    RunTrial {
+        file: PathBuf,
+        #[arg(long)]
+        index: usize,
+        #[arg(long, default_value_t = 1)]
+        count: usize,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 #[derive(Debug, clap::Args)]

@@ -79,7 +79,10 @@ pub struct TransportStats {
 #[derive(Debug)]
 enum Pending {
     /// Sent to `target`; `waiter` is the trial thread to wake when it is answered.
-    Waiting { target: u32, waiter: std::thread::Thread },
+    Waiting {
+        target: u32,
+        waiter: std::thread::Thread,
+    },
     Done(Vec<AgentOutcome>),
     Lost,
     Failed(WireError),

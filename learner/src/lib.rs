@@ -15,3 +15,4 @@ pub mod results;
 pub mod runner;
 pub mod stateless;
 pub mod stats;
+pub mod sweep;

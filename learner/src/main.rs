@@ -11,6 +11,7 @@ fn main() {
         Command::Bench(args) => commands::bench::run(args),
         Command::Evaluator(args) => commands::evaluator(args),
         Command::Serve(args) => commands::serve::run(args),
+        Command::Sweep(args) => commands::sweep::run(args),
         Command::Evaluate(args) => commands::evaluate(args),
         Command::Presets => {
             let lines: Vec<String> = stepstone::experiment::PRESETS

@@ -4,6 +4,7 @@ pub mod bench;
 pub mod run;
 pub mod score;
 pub mod serve;
+pub mod sweep;
 
 use stepstone_evaluator::Kernel;
 

@@ -217,7 +217,7 @@ fn draw_plots(
     Ok(files)
 }
 
-fn install_interrupt_handler(stop: Arc<AtomicBool>) {
+pub(crate) fn install_interrupt_handler(stop: Arc<AtomicBool>) {
     // A second Ctrl-C ends the process at once.
     let _ = ctrlc::set_handler(move || {
         if stop.swap(true, Ordering::SeqCst) {
@@ -227,14 +227,14 @@ fn install_interrupt_handler(stop: Arc<AtomicBool>) {
 }
 
 /// Progress: a bar when stderr is a terminal, plain lines otherwise.
-struct Log {
+pub(crate) struct Log {
     bar: Option<indicatif::ProgressBar>,
     start: Instant,
     name: String,
 }
 
 impl Log {
-    fn new(total: usize, name: &str) -> Log {
+    pub(crate) fn new(total: usize, name: &str) -> Log {
         let bar = std::io::stderr().is_terminal().then(|| {
             let bar = indicatif::ProgressBar::new(total as u64);
             bar.set_style(
@@ -250,14 +250,14 @@ impl Log {
     }
 
     #[allow(clippy::print_stderr)]
-    fn line(&self, message: &str) {
+    pub(crate) fn line(&self, message: &str) {
         match &self.bar {
             Some(bar) => bar.println(message),
             None => eprintln!("{message}"),
         }
     }
 
-    fn progress(&self, done: usize, planned: usize, unit: &runner::Unit) {
+    pub(crate) fn progress(&self, done: usize, planned: usize, unit: &runner::Unit) {
         match &self.bar {
             Some(bar) => bar.set_position(done as u64),
             None => {
@@ -274,7 +274,7 @@ impl Log {
         }
     }
 
-    fn finish(&self) {
+    pub(crate) fn finish(&self) {
         if let Some(bar) = &self.bar {
             bar.finish_and_clear();
         }

@@ -1,0 +1,203 @@
+//! `stepstone sweep`: run a sweep's missing trials (or write a Slurm job array for them),
+//! report its status, aggregate it into one results folder per cell.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::time::Duration;
+
+use rayon::prelude::*;
+
+use super::run::{Log, install_interrupt_handler, write_results};
+use crate::cli::{SweepAction, SweepArgs, SweepRunArgs};
+use crate::eval::{Backend, InProcess};
+use crate::failure::Failure;
+use crate::ipc::{PoolOptions, ProcessPool};
+use crate::results::{self, Provenance};
+use crate::sweep::{MAX_ARRAY_SIZE, Sweep, ranges, slurm_script};
+
+pub fn run(args: &SweepArgs) -> Result<(), Failure> {
+    match &args.action {
+        Some(SweepAction::Status { file, out }) => status(file, out.as_deref()),
+        Some(SweepAction::Aggregate { file, out, no_plots }) => aggregate(file, out.as_deref(), !no_plots),
+        Some(SweepAction::RunTrial { file, index, count, out }) => run_trials(file, out.as_deref(), *index, *count),
+        None => {
+            let Some(file) = &args.run.file else {
+                return Err(Failure::input("sweep: give a sweep file (or status / aggregate / run-trial)"));
+            };
+            if args.run.slurm { slurm(file, &args.run) } else { run_local(file, &args.run) }
+        }
+    }
+}
+
+fn load(file: &Path, out: Option<&Path>) -> Result<(Sweep, PathBuf), Failure> {
+    let sweep = Sweep::load(file).map_err(|e| Failure::input(format!("{}: {e}", file.display())))?;
+    let out = out.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("results/sweeps").join(&sweep.file.name));
+    std::fs::create_dir_all(out.join("trials")).map_err(|e| Failure::input(format!("{}: {e}", out.display())))?;
+    Ok((sweep, out))
+}
+
+fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
+    let (sweep, out) = load(file, args.out.as_deref())?;
+    let missing = sweep.missing(&out);
+    let log = Log::new(missing.len(), &sweep.file.name);
+    log.line(&format!(
+        "{}: {} trials, {} done, {} to run, in {}",
+        sweep.file.name,
+        sweep.trials.len(),
+        sweep.trials.len() - missing.len(),
+        missing.len(),
+        out.display()
+    ));
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let workers = args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+    let stop = Arc::new(AtomicBool::new(false));
+    install_interrupt_handler(Arc::clone(&stop));
+    let (backend, threads): (Box<dyn Backend>, usize) = if args.in_process {
+        (Box::new(InProcess::new()), workers)
+    } else {
+        let mut options = PoolOptions::new(workers);
+        options.pin = !args.no_pin;
+        let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        (Box::new(pool), 3 * workers)
+    };
+    let done = AtomicUsize::new(0);
+    let pool =
+        rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| Failure::runtime(e.to_string()))?;
+    let result: anyhow::Result<()> = pool.install(|| {
+        missing.par_iter().try_for_each(|&i| {
+            if sweep.run_trial(&out, i, backend.as_ref(), &stop)? {
+                let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+                log.progress(d, missing.len(), &sweep.trials[i].1);
+            }
+            Ok(())
+        })
+    });
+    log.finish();
+    result.map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    let left = sweep.missing(&out).len();
+    if left > 0 {
+        return Err(Failure::Interrupted(format!(
+            "interrupted: {left} trials still missing; run the sweep again to finish"
+        )));
+    }
+    log.line(&format!(
+        "{}: all {} trials done; `stepstone sweep aggregate {}` builds the results",
+        sweep.file.name,
+        sweep.trials.len(),
+        file.display()
+    ));
+    Ok(())
+}
+
+fn run_trials(file: &Path, out: Option<&Path>, index: usize, count: usize) -> Result<(), Failure> {
+    let (sweep, out) = load(file, out)?;
+    let stop = AtomicBool::new(false);
+    let backend = InProcess::new();
+    for i in index..(index + count).min(sweep.trials.len()) {
+        if !Sweep::trial_path(&out, i).exists() {
+            sweep.run_trial(&out, i, &backend, &stop).map_err(|e| Failure::runtime(format!("trial {i}: {e:#}")))?;
+        }
+    }
+    Ok(())
+}
+
+fn status(file: &Path, out: Option<&Path>) -> Result<(), Failure> {
+    let (sweep, out) = load(file, out)?;
+    let missing = sweep.missing(&out);
+    let mut lines = vec![format!(
+        "{}: {} of {} trials done, {} missing",
+        sweep.file.name,
+        sweep.trials.len() - missing.len(),
+        sweep.trials.len(),
+        missing.len()
+    )];
+    for (c, cell) in sweep.cells.iter().enumerate() {
+        let total = sweep.trials.iter().filter(|(x, _)| *x == c).count();
+        let left = missing.iter().filter(|&&i| sweep.trials[i].0 == c).count();
+        lines.push(format!("  {}: {} of {total}", cell.name, total - left));
+    }
+    if !missing.is_empty() {
+        lines.push(format!("missing trials: {}", ranges(&missing)));
+        let mut tasks: Vec<usize> = missing.iter().map(|&i| i / chunk_of(&out)).collect();
+        tasks.dedup();
+        lines.push(format!("missing array tasks (chunk {}): {}", chunk_of(&out), ranges(&tasks)));
+    }
+    crate::output::print_line(&lines.join("\n"))
+}
+
+/// The chunk size of the Slurm script written for this sweep (1 if none).
+fn chunk_of(out: &Path) -> usize {
+    std::fs::read_to_string(out.join("slurm").join("chunk"))
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .filter(|&c| c > 0)
+        .unwrap_or(1)
+}
+
+fn slurm(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
+    let (sweep, out) = load(file, args.out.as_deref())?;
+    if args.chunk == 0 || args.max_running == 0 {
+        return Err(Failure::input("--chunk and --max-running must be at least 1"));
+    }
+    let abs = |p: &Path| std::fs::canonicalize(p).map_err(|e| Failure::input(format!("{}: {e}", p.display())));
+    let (file_abs, out_abs) = (abs(file)?, abs(&out)?);
+    let exe = std::env::current_exe().map_err(|e| Failure::runtime(e.to_string()))?;
+    let tasks = sweep.trials.len().div_ceil(args.chunk);
+    let dir = out_abs.join("slurm");
+    std::fs::create_dir_all(dir.join("logs")).map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
+    let script = dir.join("sweep.sbatch");
+    let text = slurm_script(&file_abs, &out_abs, &exe, &sweep.file.name, tasks, args.chunk, args.max_running);
+    results::write_atomic(&script, text.as_bytes()).map_err(|e| Failure::runtime(e.to_string()))?;
+    results::write_atomic(&dir.join("chunk"), args.chunk.to_string().as_bytes())
+        .map_err(|e| Failure::runtime(e.to_string()))?;
+    let mut lines = vec![format!(
+        "wrote {} ({} trials, {tasks} array tasks of {} trial(s))",
+        script.display(),
+        sweep.trials.len(),
+        args.chunk
+    )];
+    let per = MAX_ARRAY_SIZE - 1;
+    for (k, offset) in (0..tasks).step_by(per).enumerate() {
+        let count = per.min(tasks - offset);
+        let env = if offset == 0 { String::new() } else { format!("STEPSTONE_OFFSET={offset} ") };
+        lines.push(format!(
+            "submit part {}: {env}sbatch --export=ALL --array=0-{}%{} {}",
+            k + 1,
+            count - 1,
+            args.max_running,
+            script.display()
+        ));
+    }
+    lines.push(format!("afterwards: stepstone sweep status {0}; stepstone sweep aggregate {0}", file.display()));
+    crate::output::print_line(&lines.join("\n"))
+}
+
+fn aggregate(file: &Path, out: Option<&Path>, draw: bool) -> Result<(), Failure> {
+    let (sweep, out) = load(file, out)?;
+    let provenance = Provenance::collect("trial files of a sweep".into(), "recorded per trial".into(), 0);
+    let mut lines = Vec::new();
+    for (c, cell) in sweep.cells.iter().enumerate() {
+        let outcome = sweep.outcome(&out, c).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        let dir = out.join(&cell.name);
+        std::fs::create_dir_all(&dir).map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
+        results::write_atomic(&dir.join("config.toml"), results::config_toml(&cell.experiment).as_bytes())
+            .map_err(|e| Failure::runtime(e.to_string()))?;
+        let warnings = std::cell::RefCell::new(Vec::new());
+        write_results(&dir, &cell.experiment, &outcome, &provenance, draw, &|m| {
+            warnings.borrow_mut().push(m.to_string())
+        })?;
+        lines.extend(warnings.into_inner());
+        lines.push(format!(
+            "{}: {} of {} trials -> {}",
+            cell.name,
+            outcome.records.len(),
+            outcome.planned,
+            dir.display()
+        ));
+    }
+    crate::output::print_line(&lines.join("\n"))
+}

@@ -1,0 +1,303 @@
+//! Sweeps: a TOML grid over experiments, seeds and parameters, run trial by trial with one
+//! result file per trial (written atomically), so that a sweep resumes after any crash
+//! without losing or duplicating a trial, and can be spread over a Slurm job array.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use serde::{Deserialize, Serialize};
+use stepstone_shared::ConfigError;
+
+use crate::eval::Backend;
+use crate::experiment::{Experiment, Overrides};
+use crate::runner::{self, Point, RunOutcome, TrialRecord, Unit};
+
+/// A sweep file as written. Unknown keys are an error.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepFile {
+    pub name: String,
+    /// Presets or experiment files (relative to the sweep file).
+    pub experiments: Vec<String>,
+    /// Experiment seeds; default: each experiment's own.
+    #[serde(default)]
+    pub seeds: Vec<u64>,
+    /// Trials per reward and setting; default: each experiment's own.
+    pub trials: Option<u32>,
+    /// Generations (episodes); default: each experiment's own.
+    pub generations: Option<u32>,
+    #[serde(default)]
+    pub grid: Grid,
+}
+
+/// Parameters swept in every experiment.
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grid {
+    /// Coupling values (homogeneous rover domain, or the stateless threshold).
+    #[serde(default)]
+    pub coupling: Vec<u32>,
+    /// Team sizes (homogeneous rover domain: `rovers = [n]`).
+    #[serde(default)]
+    pub rovers: Vec<u32>,
+}
+
+/// One experiment of the sweep at one seed and grid point.
+#[derive(Clone, Debug)]
+pub struct Cell {
+    /// `<experiment>-seed<s>[-coupling<c>][-rovers<n>]`, the name of its results folder.
+    pub name: String,
+    pub experiment: Experiment,
+}
+
+/// A checked sweep: its cells and every trial, numbered.
+#[derive(Clone, Debug)]
+pub struct Sweep {
+    pub file: SweepFile,
+    pub cells: Vec<Cell>,
+    /// `(cell, unit)` of trial `i`.
+    pub trials: Vec<(usize, Unit)>,
+}
+
+impl Sweep {
+    pub fn load(path: &Path) -> Result<Sweep, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError::new(path.display().to_string(), format!("cannot read: {e}")))?;
+        let file: SweepFile = toml::from_str(&text).map_err(|e| ConfigError::new("sweep", e.message().to_string()))?;
+        if file.name.is_empty() || file.name.contains(['/', '\\']) {
+            return Err(ConfigError::new("name", "must be a non-empty name without slashes"));
+        }
+        if file.experiments.is_empty() {
+            return Err(ConfigError::new("experiments", "name at least one preset or experiment file"));
+        }
+        let base = path.parent().unwrap_or(Path::new("."));
+        let seeds: Vec<Option<u64>> =
+            if file.seeds.is_empty() { vec![None] } else { file.seeds.iter().map(|&s| Some(s)).collect() };
+        let couplings: Vec<Option<u32>> = if file.grid.coupling.is_empty() {
+            vec![None]
+        } else {
+            file.grid.coupling.iter().map(|&c| Some(c)).collect()
+        };
+        let rovers: Vec<Option<u32>> =
+            if file.grid.rovers.is_empty() { vec![None] } else { file.grid.rovers.iter().map(|&r| Some(r)).collect() };
+        let mut cells = Vec::new();
+        for spec in &file.experiments {
+            let resolved = if crate::experiment::PRESETS.iter().any(|(n, _)| n == spec) {
+                spec.clone()
+            } else {
+                base.join(spec).display().to_string()
+            };
+            for &seed in &seeds {
+                for &coupling in &couplings {
+                    for &n in &rovers {
+                        let overrides = Overrides { trials: file.trials, generations: file.generations, seed };
+                        let mut experiment = Experiment::load(&resolved, &overrides)
+                            .map_err(|e| e.within(&format!("experiments[{spec}]: ")))?;
+                        if coupling.is_some() && experiment.swept.is_some() {
+                            return Err(ConfigError::new(
+                                "grid.coupling",
+                                format!("experiment `{spec}` already sweeps the coupling itself"),
+                            ));
+                        }
+                        if coupling.is_some() || n.is_some() {
+                            let mut ef = experiment.file.clone();
+                            if let Some(rover) = &mut ef.rover {
+                                if let Some(c) = coupling {
+                                    rover.domain.coupling = Some(c);
+                                    rover.domain.requirements = None;
+                                }
+                                if let Some(n) = n {
+                                    rover.domain.rovers = vec![n];
+                                }
+                            } else if let Some(stateless) = &mut ef.stateless {
+                                if let Some(c) = coupling {
+                                    stateless.coupling = c;
+                                }
+                                if n.is_some() {
+                                    return Err(ConfigError::new("grid.rovers", "only for the rover domain"));
+                                }
+                            }
+                            let text = toml::to_string(&ef).map_err(|e| ConfigError::new("sweep", e.to_string()))?;
+                            experiment = Experiment::parse(&text, &Overrides::default())
+                                .map_err(|e| e.within(&format!("experiments[{spec}]: ")))?;
+                        }
+                        let mut name = format!("{}-seed{}", experiment.name, experiment.seed);
+                        if let Some(c) = coupling {
+                            name.push_str(&format!("-coupling{c}"));
+                        }
+                        if let Some(n) = n {
+                            name.push_str(&format!("-rovers{n}"));
+                        }
+                        cells.push(Cell { name, experiment });
+                    }
+                }
+            }
+        }
+        let trials = cells
+            .iter()
+            .enumerate()
+            .flat_map(|(c, cell)| runner::units(&cell.experiment).into_iter().map(move |u| (c, u)))
+            .collect();
+        Ok(Sweep { file, cells, trials })
+    }
+
+    /// The file of trial `i` under `out`.
+    pub fn trial_path(out: &Path, i: usize) -> PathBuf {
+        out.join("trials").join(format!("{i:07}.json"))
+    }
+
+    /// Indices of the trials without a result file.
+    pub fn missing(&self, out: &Path) -> Vec<usize> {
+        (0..self.trials.len()).filter(|&i| !Sweep::trial_path(out, i).exists()).collect()
+    }
+
+    /// Runs trial `i` with `backend` and writes its file (write, then rename).
+    pub fn run_trial(&self, out: &Path, i: usize, backend: &dyn Backend, stop: &AtomicBool) -> anyhow::Result<bool> {
+        let (c, unit) = self.trials[i];
+        let Some(record) = runner::run_unit(&self.cells[c].experiment, unit, backend, stop)? else { return Ok(false) };
+        let file = TrialFile::from_record(i, &self.cells[c].name, &record);
+        let path = Sweep::trial_path(out, i);
+        std::fs::create_dir_all(path.parent().expect("trial files live in a folder"))?;
+        crate::results::write_atomic(&path, serde_json::to_string(&file)?.as_bytes())?;
+        Ok(true)
+    }
+
+    /// The finished records of cell `c`, read back from their files.
+    pub fn records(&self, out: &Path, c: usize) -> anyhow::Result<Vec<TrialRecord>> {
+        let mut records = Vec::new();
+        for (i, &(cell, unit)) in self.trials.iter().enumerate() {
+            if cell != c {
+                continue;
+            }
+            let path = Sweep::trial_path(out, i);
+            let Ok(text) = std::fs::read_to_string(&path) else { continue };
+            let file: TrialFile =
+                serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            if file.index != i
+                || file.cell != self.cells[c].name
+                || file.reward != unit.reward.name()
+                || file.trial != unit.trial
+            {
+                anyhow::bail!(
+                    "{}: belongs to another sweep (cell {}, trial {})",
+                    path.display(),
+                    file.cell,
+                    file.trial
+                );
+            }
+            records.push(file.into_record(unit));
+        }
+        Ok(records)
+    }
+
+    /// The outcome of cell `c` as far as its trial files go.
+    pub fn outcome(&self, out: &Path, c: usize) -> anyhow::Result<RunOutcome> {
+        let records = self.records(out, c)?;
+        let planned = self.trials.iter().filter(|(cell, _)| *cell == c).count();
+        Ok(RunOutcome { interrupted: records.len() < planned, records, planned, wall: std::time::Duration::ZERO })
+    }
+}
+
+/// One trial's result file.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrialFile {
+    pub index: usize,
+    pub cell: String,
+    pub reward: String,
+    pub trial: u32,
+    pub variant: usize,
+    /// `[step, calls_to_g, performance, mean_c or null]`.
+    pub points: Vec<(u32, u64, f64, Option<f64>)>,
+    pub g_computed: Option<u64>,
+}
+
+impl TrialFile {
+    fn from_record(index: usize, cell: &str, r: &TrialRecord) -> TrialFile {
+        TrialFile {
+            index,
+            cell: cell.to_string(),
+            reward: r.unit.reward.name().to_string(),
+            trial: r.unit.trial,
+            variant: r.unit.variant,
+            points: r.points.iter().map(|p| (p.step, p.calls_to_g, p.performance, p.mean_c)).collect(),
+            g_computed: r.g_computed,
+        }
+    }
+
+    fn into_record(self, unit: Unit) -> TrialRecord {
+        TrialRecord {
+            unit,
+            points: self
+                .points
+                .into_iter()
+                .map(|(step, calls_to_g, performance, mean_c)| Point { step, calls_to_g, performance, mean_c })
+                .collect(),
+            g_computed: self.g_computed,
+            path: None,
+        }
+    }
+}
+
+/// `0-3,7,9-12`: indices as ranges, for Slurm's `--array`.
+pub fn ranges(indices: &[usize]) -> String {
+    let mut parts = Vec::new();
+    let mut k = 0;
+    while k < indices.len() {
+        let start = indices[k];
+        let mut end = start;
+        while k + 1 < indices.len() && indices[k + 1] == end + 1 {
+            k += 1;
+            end = indices[k];
+        }
+        parts.push(if start == end { start.to_string() } else { format!("{start}-{end}") });
+        k += 1;
+    }
+    parts.join(",")
+}
+
+/// Slurm's default `MaxArraySize`: task ids stay below it; larger sweeps are split.
+pub const MAX_ARRAY_SIZE: usize = 1001;
+
+/// The job-array script: task `t` of a submission with `STEPSTONE_OFFSET=o` runs trials
+/// `(o + t) * chunk ..` (at most `chunk` of them).
+pub fn slurm_script(
+    sweep_file: &Path,
+    out: &Path,
+    exe: &Path,
+    name: &str,
+    tasks: usize,
+    chunk: usize,
+    max_running: usize,
+) -> String {
+    let last = tasks.min(MAX_ARRAY_SIZE - 1).saturating_sub(1);
+    format!(
+        "#!/bin/bash\n\
+         # stepstone sweep `{name}`: one array task per {chunk} trial(s). Submit with\n\
+         #   sbatch {script}\n\
+         # and resubmit only missing tasks with --array=LIST (see `stepstone sweep status`).\n\
+         #SBATCH --job-name=stepstone-{name}\n\
+         #SBATCH --array=0-{last}%{max_running}\n\
+         #SBATCH --cpus-per-task=1\n\
+         #SBATCH --output={logs}/%A_%a.out\n\
+         set -euo pipefail\n\
+         task=$(( ${{STEPSTONE_OFFSET:-0}} + SLURM_ARRAY_TASK_ID ))\n\
+         exec {exe} sweep run-trial {file} --out {out} --index $(( task * {chunk} )) --count {chunk}\n",
+        script = out.join("slurm").join("sweep.sbatch").display(),
+        logs = out.join("slurm").join("logs").display(),
+        exe = exe.display(),
+        file = sweep_file.display(),
+        out = out.display(),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_compress() {
+        assert_eq!(ranges(&[0, 1, 2, 3, 7, 9, 10, 11, 12]), "0-3,7,9-12");
+        assert_eq!(ranges(&[5]), "5");
+        assert_eq!(ranges(&[]), "");
+    }
+}

@@ -1,0 +1,159 @@
+//! Sweeps: resumable after kill -9, trial files independent of where they ran, Slurm scripts.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("stepstone-sweep-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn stepstone(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_stepstone")).args(args).output().unwrap()
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = stepstone(args);
+    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn sweep_file(dir: &Path, generations: u32) -> PathBuf {
+    let path = dir.join("sweep.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "name = \"t\"\nexperiments = [\"exp.toml\", \"fig4.2\"]\nseeds = [4, 5]\ntrials = 3\ngenerations = {generations}\n[grid]\ncoupling = [2, 3]\n"
+        ),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("exp.toml"),
+        "name = \"r\"\nrewards = [\"G\", \"Dpp\"]\n[rover.learner]\npool_size = 5\n[rover.domain]\nrovers = [5]\npois = 5\ncoupling = 2\n",
+    )
+    .unwrap();
+    path
+}
+
+fn trial_files(out: &Path) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> =
+        std::fs::read_dir(out.join("trials")).map(|d| d.flatten().map(|e| e.path()).collect()).unwrap_or_default();
+    files.sort();
+    files
+}
+
+#[test]
+fn a_sweep_killed_at_any_moment_resumes_without_losing_or_duplicating_a_trial() {
+    let dir = temp("kill");
+    let file = sweep_file(&dir, 150);
+    let (file, clean, noisy) = (file.to_str().unwrap(), dir.join("clean"), dir.join("noisy"));
+    ok(&["sweep", file, "--out", clean.to_str().unwrap(), "--in-process", "--workers", "2"]);
+    let total = trial_files(&clean).len();
+    // 2 seeds x 2 couplings, times 2 rewards x 3 trials (rover) and 3 rewards x 3 trials (fig4.2).
+    assert_eq!(total, 2 * 2 * (2 * 3) + 2 * 2 * (3 * 3));
+    // Kill -9 in the middle, twice, then finish.
+    for _ in 0..2 {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+            .args(["sweep", file, "--out", noisy.to_str().unwrap(), "--in-process", "--workers", "2"])
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let start = Instant::now();
+        let before = trial_files(&noisy).len();
+        while trial_files(&noisy).len() < before + 3 && start.elapsed() < Duration::from_secs(30) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+    let partial = trial_files(&noisy).len();
+    assert!(partial < total, "the sweep finished before it was killed");
+    // No half-written file: every one parses.
+    for f in trial_files(&noisy) {
+        assert!(f.extension().is_some_and(|e| e == "json"), "stray file {}", f.display());
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&f).unwrap()).unwrap();
+    }
+    let status = ok(&["sweep", "status", file, "--out", noisy.to_str().unwrap()]);
+    assert!(status.contains(&format!("{partial} of {total} trials done")), "{status}");
+    ok(&["sweep", file, "--out", noisy.to_str().unwrap(), "--in-process"]);
+    assert_eq!(trial_files(&noisy).len(), total);
+    for (a, b) in trial_files(&clean).iter().zip(trial_files(&noisy)) {
+        assert_eq!(std::fs::read_to_string(a).unwrap(), std::fs::read_to_string(&b).unwrap(), "{}", a.display());
+    }
+    ok(&["sweep", "aggregate", file, "--out", clean.to_str().unwrap(), "--no-plots"]);
+    ok(&["sweep", "aggregate", file, "--out", noisy.to_str().unwrap(), "--no-plots"]);
+    for cell in ["r-seed4-coupling2", "fig4.2-seed5-coupling3"] {
+        let read = |root: &Path| std::fs::read_to_string(root.join(cell).join("curves.csv")).unwrap();
+        assert_eq!(read(&clean), read(&noisy), "{cell}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn run_trial_by_index_writes_what_a_local_sweep_writes_and_slurm_scripts_are_sound() {
+    let dir = temp("slurm");
+    let file = sweep_file(&dir, 10);
+    let file = file.to_str().unwrap();
+    let (a, b) = (dir.join("a"), dir.join("b"));
+    ok(&["sweep", file, "--out", a.to_str().unwrap(), "--workers", "1"]);
+    ok(&["sweep", "run-trial", file, "--out", b.to_str().unwrap(), "--index", "4", "--count", "4"]);
+    let names: Vec<String> =
+        trial_files(&b).iter().map(|p| p.file_name().unwrap().to_string_lossy().to_string()).collect();
+    assert_eq!(names, ["0000004.json", "0000005.json", "0000006.json", "0000007.json"]);
+    for n in &names {
+        let read = |root: &Path| std::fs::read_to_string(root.join("trials").join(n)).unwrap();
+        assert_eq!(read(&a), read(&b), "{n}");
+    }
+    let printed = ok(&["sweep", file, "--out", b.to_str().unwrap(), "--slurm", "--chunk", "4", "--max-running", "3"]);
+    let script = std::fs::read_to_string(b.join("slurm/sweep.sbatch")).unwrap();
+    let total = trial_files(&a).len();
+    assert!(script.contains(&format!("#SBATCH --array=0-{}%3", total.div_ceil(4) - 1)), "{script}");
+    assert!(
+        script.contains("sweep run-trial") && script.contains("--count 4") && script.contains("task * 4"),
+        "{script}"
+    );
+    assert!(printed.contains("sbatch"), "{printed}");
+    // Status names the missing array tasks for resubmission with --array.
+    let status = ok(&["sweep", "status", file, "--out", b.to_str().unwrap()]);
+    assert!(status.contains("missing array tasks (chunk 4): 0,2-"), "{status}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn sweeps_larger_than_max_array_size_are_split() {
+    let dir = temp("split");
+    let path = dir.join("big.toml");
+    std::fs::write(&path, "name = \"big\"\nexperiments = [\"fig4.3\"]\nseeds = [1, 2, 3, 4, 5]\ntrials = 50\n")
+        .unwrap();
+    let out = dir.join("out");
+    let printed = ok(&["sweep", path.to_str().unwrap(), "--out", out.to_str().unwrap(), "--slurm"]);
+    // 5 seeds x 9 couplings x 3 rewards x 50 trials = 6750 tasks: 7 submissions.
+    assert_eq!(printed.matches("sbatch --export").count(), 7, "{printed}");
+    assert!(printed.contains("STEPSTONE_OFFSET=6000 sbatch --export=ALL --array=0-749%16"), "{printed}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_sweeps_fail_with_exit_2() {
+    let dir = temp("bad");
+    let path = dir.join("bad.toml");
+    for (text, needle) in [
+        ("name = \"x\"\nexperiments = []\n", "experiments"),
+        ("name = \"x\"\nexperiments = [\"fig9.9\"]\n", "fig9.9"),
+        ("name = \"x\"\nexperiments = [\"fig4.3\"]\nseedz = [1]\n", "seedz"),
+        ("name = \"x\"\nexperiments = [\"fig4.3\"]\n[grid]\ncoupling = [2]\n", "already sweeps"),
+    ] {
+        std::fs::write(&path, text).unwrap();
+        let out = stepstone(&["sweep", path.to_str().unwrap(), "--out", dir.join("o").to_str().unwrap()]);
+        assert_eq!(out.status.code(), Some(2), "{text}");
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains(needle),
+            "{text}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
