@@ -26,6 +26,9 @@ pub struct Client {
     pub agents: usize,
     pub weights_per_agent: usize,
     pub timeout: Duration,
+    /// The protocol version this client puts in its requests ([`VERSION`]; other values
+    /// exist to test how a server answers an incompatible client).
+    pub protocol_version: u32,
 }
 
 impl Client {
@@ -67,6 +70,7 @@ impl Client {
             agents: 0,
             weights_per_agent: 0,
             timeout: Duration::from_secs(30),
+            protocol_version: VERSION,
         };
         let hello = client.request(&[], 0, 0, 0, 0, &mut Vec::new())?;
         client.server_pid = hello.server_pid;
@@ -102,7 +106,7 @@ impl Client {
         let mut sample = sample.write_from_slice(weights);
         *sample.user_header_mut() = RequestHeader {
             magic: MAGIC,
-            version: VERSION,
+            version: self.protocol_version,
             client_id: self.client_id,
             request_id,
             team_count: teams,

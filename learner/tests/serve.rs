@@ -69,6 +69,11 @@ fn served_rewards_equal_in_process_rewards_and_bad_requests_are_answered() {
     assert!(err.contains("reward kind"), "{err}");
     let err = client.request(&weights[..12 * 101 - 1], 1, 12, 101, 2, &mut out).unwrap_err().to_string();
     assert!(err.contains("size"), "{err}");
+    // An incompatible client gets a clear version error, not garbage.
+    client.protocol_version = 99;
+    let err = client.evaluate(&weights[..12 * 101], RewardKind::G, &mut out).unwrap_err().to_string();
+    assert!(err.contains("protocol version mismatch"), "{err}");
+    client.protocol_version = stepstone_shared::wire::VERSION;
     // A second client, interleaved: each gets its own answers.
     let mut other = connect(&service);
     let mut a = Vec::new();

@@ -157,3 +157,15 @@ def test_a_killed_client_leaves_nothing_behind(server):
     # And the server still serves.
     with Client(service) as client:
         assert client.evaluate(np.zeros((1, 9, 101), dtype=np.float32))["G"].shape == (1, 9)
+
+
+def test_an_incompatible_client_gets_a_version_error(server, monkeypatch):
+    import stepstone_client
+
+    service, _, _ = server
+    with Client(service) as client:
+        monkeypatch.setattr(stepstone_client, "VERSION", 99)
+        # Whichever side notices first (the server's rejection or the client's own check of
+        # the answer's version), the error names the version mismatch.
+        with pytest.raises(stepstone_client.StepstoneError, match="version mismatch"):
+            client.evaluate(np.zeros((1, client.agents, client.weights_per_agent), dtype=np.float32))

@@ -105,7 +105,7 @@ impl ResultKind {
 pub enum WireError {
     #[error("wrong magic number (not a stepstone sample)")]
     BadMagic = 1,
-    #[error("protocol version mismatch (evaluator speaks version {VERSION})")]
+    #[error("protocol version mismatch (the answering side speaks version {VERSION})")]
     BadVersion = 2,
     #[error("payload size does not match the header's team, agent and weight counts")]
     BadSize = 3,
