@@ -6,6 +6,9 @@
 //! aarch64) gives the same bits as the scalar rollout on every machine; the variants differ
 //! only in how wide the compiler may make the vectors. The best one is picked at run time.
 
+// Index loops over `0..LANES` are the shape the vectoriser turns into SIMD.
+#![allow(clippy::needless_range_loop)]
+
 use stepstone_shared::{Domain, WorldBounds};
 
 use crate::math::{select, sigmoid_lanes};

@@ -6,6 +6,7 @@
 /// polynomial for `exp(r)` on `|r| <= ln2 / 2`, and `2^n` built from its bits. Relative
 /// error about 1e-7 on the clamped range `[-87.3, 88.3]`; beyond it the result saturates.
 #[inline(always)]
+#[allow(clippy::manual_clamp)] // max/min, not clamp: the same NaN behaviour as the lane version
 pub fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
@@ -42,6 +43,7 @@ pub fn sigmoid(x: f32) -> f32 {
 /// into whole-array stages that the compiler vectorises (one loop holding all of `exp` it
 /// does not).
 #[inline(always)]
+#[allow(clippy::manual_clamp, clippy::needless_range_loop)] // see `exp`; index loops vectorise
 pub fn sigmoid_lanes<const L: usize>(v: &mut [f32; L]) {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;

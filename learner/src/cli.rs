@@ -54,13 +54,8 @@ pub struct SweepRunArgs {
     /// The sweep's folder [default: results/sweeps/<name>].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Evaluator processes (threads with --in-process) [default: one per CPU].
-    #[arg(long)]
-    pub workers: Option<usize>,
-    #[arg(long)]
-    pub in_process: bool,
-    #[arg(long)]
-    pub no_pin: bool,
+    #[command(flatten)]
+    pub evaluation: EvaluationArgs,
     /// Write a Slurm job-array script instead of running, and print how to submit it.
     #[arg(long)]
     pub slurm: bool,
@@ -203,6 +198,20 @@ pub struct RunArgs {
     /// The results folder [default: results/<date>-<experiment>].
     #[arg(long)]
     pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub evaluation: EvaluationArgs,
+    /// The iceoryx2 service name of this run, so that `stepstone-evaluator --service NAME`
+    /// started by hand can attach [default: a fresh name per run].
+    #[arg(long)]
+    pub service: Option<String>,
+    /// Do not draw plots.
+    #[arg(long)]
+    pub no_plots: bool,
+}
+
+/// How trials are evaluated (shared by `run` and `sweep`).
+#[derive(Debug, clap::Args)]
+pub struct EvaluationArgs {
     /// Evaluator processes (threads with --in-process) [default: one per available CPU].
     #[arg(long)]
     pub workers: Option<usize>,
@@ -212,13 +221,6 @@ pub struct RunArgs {
     /// Do not pin evaluator processes to cores.
     #[arg(long)]
     pub no_pin: bool,
-    /// The iceoryx2 service name of this run, so that `stepstone-evaluator --service NAME`
-    /// started by hand can attach [default: a fresh name per run].
-    #[arg(long)]
-    pub service: Option<String>,
-    /// Do not draw plots.
-    #[arg(long)]
-    pub no_plots: bool,
     /// The rollout kernel: scalar, baseline, avx2, avx512 [default: the fastest this CPU runs].
     /// All give bit-identical results.
     #[arg(long)]

@@ -111,7 +111,7 @@ fn an_evaluator_killed_mid_run_loses_nothing() {
     let quiet = dir.join("quiet");
     run_ok(&["run", exp, "--out", quiet.to_str().unwrap(), "--no-plots", "--in-process"]);
     let noisy = dir.join("noisy");
-    let mut child = stepstone()
+    let child = stepstone()
         .args(["run", exp, "--out", noisy.to_str().unwrap(), "--no-plots", "--workers", "2"])
         .stderr(Stdio::piped())
         .spawn()

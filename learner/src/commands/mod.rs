@@ -75,3 +75,54 @@ pub fn evaluate(args: &crate::cli::EvaluateArgs) -> Result<(), Failure> {
         .collect();
     crate::output::print_line(&serde_json::to_string(&rows).map_err(|e| Failure::runtime(e.to_string()))?)
 }
+
+/// Evaluation arguments, checked before any work starts.
+#[derive(Clone, Copy, Debug)]
+pub struct EvaluationPlan {
+    pub workers: usize,
+    pub kernel: Kernel,
+    pub in_process: bool,
+    pub pin: bool,
+}
+
+impl EvaluationPlan {
+    pub fn from_args(args: &crate::cli::EvaluationArgs) -> Result<EvaluationPlan, Failure> {
+        if args.workers == Some(0) {
+            return Err(Failure::input("--workers: must be at least 1"));
+        }
+        Ok(EvaluationPlan {
+            workers: args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            kernel: kernel_arg(args.kernel.as_deref())?,
+            in_process: args.in_process,
+            pin: !args.no_pin,
+        })
+    }
+
+    /// Starts the backend: in-process (`parallel_teams` splits batches over threads), or a
+    /// pool of pinned evaluator processes on `service`.
+    pub fn start(&self, in_process: bool, parallel_teams: bool, service: Option<String>) -> Result<Started, Failure> {
+        if self.in_process || in_process {
+            let backend = crate::eval::InProcess { parallel_teams, kernel: self.kernel };
+            return Ok(Started { backend: Box::new(backend), threads: self.workers, line: None });
+        }
+        let mut options = crate::ipc::PoolOptions::new(self.workers);
+        options.pin = self.pin;
+        options.service = service;
+        options.kernel = self.kernel;
+        let pool = crate::ipc::ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        pool.wait_for_evaluators(self.workers, std::time::Duration::from_secs(20))
+            .map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        let line = format!("{} evaluator processes on service {}", self.workers, pool.service());
+        // Trial threads mostly wait on evaluators: keep several batches in flight per process.
+        Ok(Started { backend: Box::new(pool), threads: (3 * self.workers).max(2), line: Some(line) })
+    }
+}
+
+/// A started evaluation backend.
+pub struct Started {
+    pub backend: Box<dyn crate::eval::Backend>,
+    /// Trial threads that keep it busy.
+    pub threads: usize,
+    /// What to log about it.
+    pub line: Option<String>,
+}

@@ -4,15 +4,13 @@ use std::io::IsTerminal;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use stepstone_shared::RewardKind;
 
 use crate::cli::RunArgs;
-use crate::eval::{Backend, InProcess};
 use crate::experiment::{Experiment, Overrides, Setting};
 use crate::failure::Failure;
-use crate::ipc::{PoolOptions, ProcessPool};
 use crate::plots::{self, Line};
 use crate::results::{self, MeanCurve, Provenance};
 use crate::runner::{self, RunOutcome};
@@ -20,37 +18,25 @@ use crate::runner::{self, RunOutcome};
 pub fn run(args: &RunArgs) -> Result<(), Failure> {
     let overrides = Overrides { trials: args.trials, generations: args.generations, seed: args.seed };
     let experiment = Experiment::load(&args.experiment, &overrides).map_err(|e| Failure::input(e.to_string()))?;
-    if args.workers == Some(0) {
-        return Err(Failure::input("--workers: must be at least 1"));
+    let plan = super::EvaluationPlan::from_args(&args.evaluation)?;
+    if let Some(name) = &args.service {
+        stepstone_shared::wire::ServiceNames::new(name).map_err(|e| Failure::input(format!("--service: {e}")))?;
     }
-    let kernel = super::kernel_arg(args.kernel.as_deref())?;
-    let workers = args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
     results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
         .map_err(|e| Failure::input(format!("{}: {e}", dir.join("config.toml").display())))?;
 
-    if let Some(name) = &args.service {
-        stepstone_shared::wire::ServiceNames::new(name).map_err(|e| Failure::input(format!("--service: {e}")))?;
-    }
     let stop = Arc::new(AtomicBool::new(false));
     install_interrupt_handler(Arc::clone(&stop));
     let units = runner::units(&experiment).len();
     let log = Log::new(units, &experiment.name);
     // The stateless domain has no rollouts to hand out: it always runs in-process.
     let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
-    let (backend, trial_threads): (Box<dyn Backend>, usize) = if args.in_process || stateless {
-        (Box::new(InProcess { parallel_teams: units < workers, kernel }), workers)
-    } else {
-        let mut options = PoolOptions::new(workers);
-        options.pin = !args.no_pin;
-        options.service = args.service.clone();
-        options.kernel = kernel;
-        let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-        pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-        log.line(&format!("{}: {workers} evaluator processes on service {}", experiment.name, pool.service()));
-        // Trial threads mostly wait on evaluators: keep several batches in flight per process.
-        (Box::new(pool), (3 * workers).max(2))
-    };
+    let super::Started { backend, threads: trial_threads, line } =
+        plan.start(stateless, units < plan.workers, args.service.clone())?;
+    if let Some(line) = line {
+        log.line(&format!("{}: {line}", experiment.name));
+    }
     log.line(&format!(
         "{}: {} trials ({} rewards x {} settings x {} trials), {} workers, writing {}",
         experiment.name,
@@ -58,14 +44,14 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         experiment.rewards.len(),
         experiment.variants.len(),
         experiment.trials,
-        workers,
+        plan.workers,
         dir.display()
     ));
     let outcome = runner::run(&experiment, backend.as_ref(), trial_threads, &stop, &|done, planned, unit| {
         log.progress(done, planned, unit)
     })?;
     log.finish();
-    let provenance = Provenance::collect(backend.name(), kernel.name().to_string(), trial_threads);
+    let provenance = Provenance::collect(backend.name(), plan.kernel.name().to_string(), trial_threads);
     write_results(&dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
     log.line(&format!(
         "{}: {} of {} trials in {:.1} s -> {}",

@@ -4,15 +4,13 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::time::Duration;
 
 use rayon::prelude::*;
 
 use super::run::{Log, install_interrupt_handler, write_results};
 use crate::cli::{SweepAction, SweepArgs, SweepRunArgs};
-use crate::eval::{Backend, InProcess};
+use crate::eval::InProcess;
 use crate::failure::Failure;
-use crate::ipc::{PoolOptions, ProcessPool};
 use crate::results::{self, Provenance};
 use crate::sweep::{MAX_ARRAY_SIZE, Sweep, ranges, slurm_script};
 
@@ -38,6 +36,7 @@ fn load(file: &Path, out: Option<&Path>) -> Result<(Sweep, PathBuf), Failure> {
 }
 
 fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
+    let plan = super::EvaluationPlan::from_args(&args.evaluation)?;
     let (sweep, out) = load(file, args.out.as_deref())?;
     let missing = sweep.missing(&out);
     let log = Log::new(missing.len(), &sweep.file.name);
@@ -52,18 +51,12 @@ fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     if missing.is_empty() {
         return Ok(());
     }
-    let workers = args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
     let stop = Arc::new(AtomicBool::new(false));
     install_interrupt_handler(Arc::clone(&stop));
-    let (backend, threads): (Box<dyn Backend>, usize) = if args.in_process {
-        (Box::new(InProcess::new()), workers)
-    } else {
-        let mut options = PoolOptions::new(workers);
-        options.pin = !args.no_pin;
-        let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-        pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-        (Box::new(pool), 3 * workers)
-    };
+    let super::Started { backend, threads, line } = plan.start(false, false, None)?;
+    if let Some(line) = line {
+        log.line(&format!("{}: {line}", sweep.file.name));
+    }
     let done = AtomicUsize::new(0);
     let pool =
         rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| Failure::runtime(e.to_string()))?;
