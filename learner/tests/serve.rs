@@ -46,7 +46,7 @@ fn connect(service: &str) -> Client {
 #[test]
 fn served_rewards_equal_in_process_rewards_and_bad_requests_are_answered() {
     let service = format!("rs-{}", std::process::id());
-    let _server = serve(&service);
+    let server = serve(&service);
     let mut client = connect(&service);
     assert_eq!((client.agents, client.weights_per_agent), (12, 101));
     let domain = Domain::from_toml("coupling = 3").unwrap();
@@ -82,6 +82,10 @@ fn served_rewards_equal_in_process_rewards_and_bad_requests_are_answered() {
     client.evaluate(&weights[..2 * 12 * 101], RewardKind::G, &mut b).unwrap();
     assert_eq!(a, b);
     assert_eq!(a[0].g, local[0].g);
+    // Regression: a server stopped with SIGTERM leaves nothing of its prefix behind.
+    drop((client, other));
+    drop(server);
+    assert!(stepstone::ipc::files_of(&service).is_empty(), "{:?}", stepstone::ipc::files_of(&service));
 }
 
 #[test]
@@ -95,4 +99,9 @@ fn a_dead_server_fails_the_waiting_client_quickly() {
     let err = client.evaluate(&vec![0.0; 12 * 101], RewardKind::G, &mut Vec::new()).unwrap_err().to_string();
     assert!(err.contains("died"), "{err}");
     assert!(start.elapsed() < Duration::from_secs(3));
+    // A killed server cannot clean up; the next server under the name would. Tidy here.
+    drop(client);
+    for path in stepstone::ipc::files_of(&service) {
+        let _ = std::fs::remove_file(path);
+    }
 }

@@ -29,6 +29,14 @@ def stepstone_binary() -> str:
     raise RuntimeError("build stepstone first (cargo build --release)")
 
 
+def remove_files(service: str) -> None:
+    """Removes what a killed server (or a client that found none) leaves of its prefix."""
+    for root in (pathlib.Path("/dev/shm"), pathlib.Path("/tmp/iceoryx2")):
+        if root.exists():
+            for path in root.rglob(f"stepstone_{service}_*"):
+                path.unlink(missing_ok=True)
+
+
 def start_server(service: str, domain: pathlib.Path, seed: int = 3):
     proc = subprocess.Popen(
         [stepstone_binary(), "serve", "--service", service, "--domain", str(domain), "--seed", str(seed), "--workers", "2"],
@@ -53,6 +61,8 @@ def server(tmp_path):
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=10)
+    else:
+        remove_files(service)
 
 
 def in_process(domain: pathlib.Path, weights: np.ndarray, seed: int = 3):
@@ -129,8 +139,10 @@ def test_a_dead_server_fails_waiting_clients_with_a_clear_error(server):
 
 
 def test_no_server_is_a_clear_error():
+    service = f"nobody-{os.getpid()}"
     with pytest.raises(ServerGone, match="no stepstone service"):
-        Client(f"nobody-{os.getpid()}")
+        Client(service)
+    remove_files(service)
 
 
 def test_a_killed_client_leaves_nothing_behind(server):

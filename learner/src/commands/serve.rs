@@ -37,17 +37,37 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
     pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
     let mut session = pool.open(&domain, args.seed).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-    serve(&names, &domain, args.seed, &mut |weights, kind, out| {
-        session.evaluate(weights, &vec![false; domain.n_rovers()], kind, out)
-    })
-    .map_err(Failure::Runtime)
+    let failed = vec![false; domain.n_rovers()];
+    let result =
+        serve(&names, &domain, args.seed, &mut |weights, kind, out| session.evaluate(weights, &failed, kind, out));
+    // The service's node is gone: remove what iceoryx2 leaves of the prefix.
+    remove_files(&names.base);
+    result.map_err(Failure::Runtime)
 }
 
 type Evaluate<'a> = dyn FnMut(&[f32], RewardKind, &mut [AgentOutcome]) -> anyhow::Result<()> + 'a;
 
+fn remove_files(service: &str) {
+    for path in crate::ipc::files_of(service) {
+        let _ = std::fs::remove_file(path);
+    }
+}
+
 /// The service loop; returns on SIGINT or SIGTERM.
 pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Evaluate<'_>) -> Result<(), String> {
     let config = names.config()?;
+    // A server that crashed under this name left files behind; with no live node on the
+    // prefix, nobody uses them.
+    let mut alive = 0;
+    let _ = Node::<ipc::Service>::list(&config, |state| {
+        if matches!(state, NodeState::Alive(_)) {
+            alive += 1;
+        }
+        CallbackProgression::Continue
+    });
+    if alive == 0 {
+        remove_files(&names.base);
+    }
     let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| format!("node: {e:?}"))?;
     let name = |what: &str| -> Result<ServiceName, String> {
         names.name(what).as_str().try_into().map_err(|e| format!("service name: {e:?}"))
