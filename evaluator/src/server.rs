@@ -134,13 +134,10 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                 Err(error) => {
                     log(&format!("batch {}: rejected: {error}", h.batch_id));
                     let header = ResultHeader {
-                        magic: MAGIC,
-                        version: VERSION,
                         batch_id: h.batch_id,
-                        evaluator: me,
                         kind: ResultKind::Error as u32,
                         error: error as u32,
-                        team_count: 0,
+                        ..hello
                     };
                     send(header, 0, &mut |_| {})?;
                 }
@@ -150,13 +147,10 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                     let weights_len = payload.len() - h.agents_per_team as usize;
                     let failed: Vec<bool> = payload[weights_len..].iter().map(|&f| f != 0.0).collect();
                     let header = ResultHeader {
-                        magic: MAGIC,
-                        version: VERSION,
                         batch_id: h.batch_id,
-                        evaluator: me,
                         kind: ResultKind::Outcomes as u32,
-                        error: 0,
                         team_count: h.team_count,
+                        ..hello
                     };
                     let batch = Batch { weights: &payload[..weights_len], failed: &failed, kind };
                     worked = true;
