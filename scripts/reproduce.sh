@@ -17,3 +17,4 @@ for p in "${presets[@]}"; do
   rm -f "results/$p/curves.csv"
 done
 echo "reproduction of ${presets[*]}: $(( $(date +%s) - start )) s wall"
+python3 scripts/results_table.py
