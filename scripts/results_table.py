@@ -25,6 +25,42 @@ CLAIMS = [
 ]
 
 
+# A word per figure on how the measurement compares with the claim, written after reading the
+# numbers (they come from the summaries; only these words are written by hand).
+WORDS = {
+    "fig4.2": "Agrees: D never reaches 90% of D++'s final mean within its whole budget of calls to G, so the "
+    "speed-up is larger than the thesis' 6x; D++ ends near optimal.",
+    "fig4.3": "Agrees: G and D fall to about 0.07 at C = 10 while D++ stays at 0.80-1.00, and at C = 2 D (1.00) "
+    "is above D++ (0.77), where adding partners rewards crowding.",
+    "fig4.4": "Partly: D and D++ are optimal at every C (D++ equals D here, c_i = 0), but G is lower only for "
+    "C <= 5; for larger C nearly any assignment is optimal under the linear objective, G included.",
+    "fig4.5": "Agrees: D and D++ stay at 0.97-1.00 and G is lower than under the linear objective at every C.",
+    "fig5.3": "Agrees in kind, not in size: D++ ends about 44% above D (the thesis: up to 100%), and G and D never "
+    "reach 90% of D++'s final mean, so 'about 4x faster' is if anything an understatement.",
+    "fig5.4": "Agrees: the champion team moves in small groups that observe POIs together.",
+    "fig5.5": "Agrees: G and D stay low while D++ learns, ending about 2.4x higher.",
+    "fig5.6": "Agrees: the average calls to G per agent evaluation fall fastest in the first 500 generations, "
+    "more so at coupling 6.",
+    "fig5.7": "Agrees: D++ ends about 1.7x above G and D (the thesis: about 1.5x), which never reach 90% of its "
+    "final mean.",
+    "fig5.8": "Agrees: rovers of the three types travel together in mixed groups.",
+    "fig5.9": "Partly: D++ is well ahead, but G and D do not fall to zero; not analysed yet (POIs reachable from "
+    "the start box, with t = 0 counted by default, are one explanation to check).",
+    "fig5.10": "Agrees: after 25% of the rovers fail D++ drops more than G and D (below) and stays ahead of both.",
+}
+
+
+def drop_at_failures(folder, generation=2000):
+    """Each reward's mean performance just before `generation` and at the end."""
+    rows = [line.split(",") for line in (folder / "mean_curves.csv").read_text().splitlines()[1:]]
+    out = {}
+    for reward in sorted({r[0] for r in rows}):
+        mine = [(int(r[1]), float(r[3])) for r in rows if r[0] == reward]
+        before = max((g, p) for g, p in mine if g < generation)
+        out[reward] = (before[1], mine[-1][1])
+    return out
+
+
 def fmt_calls(x):
     if x is None:
         return "never"
@@ -45,6 +81,13 @@ def main() -> None:
         out.append("")
         out.append(f"Thesis: {claim}.")
         out.append("")
+        if fig in WORDS and (folder / "summary.json").exists():
+            out.append(f"Measured: {WORDS[fig]}")
+            out.append("")
+        if fig == "fig5.10" and (folder / "mean_curves.csv").exists():
+            for reward, (before, end) in drop_at_failures(folder).items():
+                out.append(f"- {reward}: {before:.2f} just before generation 2000, {end:.2f} at the end ({end - before:+.2f}).")
+            out.append("")
         summary = folder / "summary.json"
         if not summary.exists():
             out.append("Not run yet at 50 trials (`scripts/reproduce.sh " + fig + "`).")
@@ -66,10 +109,17 @@ def main() -> None:
                 + f" {r['trials']} | {e['mean']:.3f} | [{e['ci95'][0]:.3f}, {e['ci95'][1]:.3f}] | {fmt_calls(r['calls_to_g_to_90pct_of_dpp'])} |"
             )
         plots = sorted(p.name for p in folder.glob("*.png"))
+        main = next((p for p in ("paths.png", "final_vs_coupling.png", "learning_curves.png", "calls_per_evaluation.png") if p in plots), None)
+        if fig == "fig5.6":
+            main = "calls_per_evaluation.png"
         out.append("")
+        if main:
+            out.append(f"![{fig}]({fig}/{main})")
+            out.append("")
         out.append("Plots: " + ", ".join(f"[{p}]({fig}/{p})" for p in plots) + (f"; wall time {wall.group(1)} s." if wall else "."))
         out.append("")
-    out.append(f"Wall time of the figures run so far, on the 2-core machine named in each README: {total_wall:.0f} s.")
+    out.append(f"Wall time of the figures, summed from their READMEs (2-core machine, with other work running")
+    out.append(f"beside the reproduction at higher priority, so an upper bound): {total_wall:.0f} s.")
     out.append("")
     (RESULTS / "RESULTS.md").write_text("\n".join(out))
 
