@@ -114,16 +114,6 @@ impl Rollout {
         forward(domain.hidden, weights, &self.inputs, &mut self.hidden, &mut self.outputs);
         apply_motion(domain, failed, &self.outputs, state);
     }
-
-    /// The sensor inputs computed by the last step, `n_rovers x 8`.
-    pub fn last_inputs(&self) -> &[f32] {
-        &self.inputs
-    }
-
-    /// The policy outputs computed by the last step, `n_rovers x 2`.
-    pub fn last_outputs(&self) -> &[f32] {
-        &self.outputs
-    }
 }
 
 /// Sensor inputs of every rover from `state` (SPEC section 1, full observability).

@@ -253,4 +253,4 @@ class Client:
                 raise ServerGone(f"the stepstone server (pid {self.server_pid}) died while request {request_id} waited")
             if time.monotonic() > deadline:
                 raise ServerGone(f"no answer to request {request_id} within {self.timeout} s")
-            self._listener.timed_wait_all(iox2.Duration.from_millis(100)) if hasattr(self._listener, "timed_wait_all") else self._listener.timed_wait(iox2.Duration.from_millis(100))
+            self._listener.timed_wait(iox2.Duration.from_millis(100))

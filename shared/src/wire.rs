@@ -347,8 +347,3 @@ pub struct ResponseHeader {
     pub server_pid: u32,
     pub reserved: u32,
 }
-
-/// Service names of a fitness service.
-pub fn serve_names(base: &str) -> Result<ServiceNames, String> {
-    ServiceNames::new(base)
-}
