@@ -4,7 +4,7 @@
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 use crate::kernel::{Kernel, LANES, LaneRollout};
-use crate::reward::{PoiView, RewardEngine};
+use crate::reward::{PoiView, RewardEngine, counted_states};
 use crate::rollout::Rollout;
 use crate::trajectory::Trajectory;
 use crate::world::World;
@@ -130,12 +130,13 @@ impl Evaluator {
         for (weights, agents) in batch.weights.chunks(group).zip(out.chunks_mut(LANES * n)) {
             let teams = weights.len() / self.team_len();
             self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
+            let n_counted = counted_states(&self.domain.reward, self.domain.n_states()).len();
             for (lane, team_out) in agents.chunks_exact_mut(n).enumerate() {
-                self.lanes.trajectory(lane, &mut self.trajectory);
                 let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
-                self.rewards.score(
+                self.rewards.score_observed(
                     pois,
-                    &self.trajectory,
+                    n_counted,
+                    self.lanes.observed(lane),
                     &self.world.rover_types,
                     &self.domain.reward,
                     batch.kind,

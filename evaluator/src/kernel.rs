@@ -9,9 +9,10 @@
 // Index loops over `0..LANES` are the shape the vectoriser turns into SIMD.
 #![allow(clippy::needless_range_loop)]
 
-use stepstone_shared::{Domain, WorldBounds};
+use stepstone_shared::{Domain, RewardParams, WorldBounds};
 
 use crate::math::{select, sigmoid_lanes};
+use crate::reward::{Observed, counted_states, radius_threshold};
 use crate::rollout::{MIN_TURN_STEP, N_INPUTS, N_OUTPUTS};
 use crate::trajectory::Trajectory;
 use crate::world::World;
@@ -88,6 +89,11 @@ pub struct LaneRollout {
     /// `(T + 1) x n` positions.
     traj_x: Vec<Lanes>,
     traj_y: Vec<Lanes>,
+    /// Scratch of the observation pass: squared POI distances and radius masks per rover.
+    d2: Vec<Lanes>,
+    masks: Vec<u32>,
+    /// Per lane: the observations of the last run, as [`crate::reward::observe`] lists them.
+    observed: Vec<Vec<Observed>>,
     n_rovers: usize,
 }
 
@@ -117,6 +123,12 @@ impl LaneRollout {
             Kernel::Avx2 => unsafe { run_avx2(self, domain, world, weights, teams, failed) },
             _ => run_lanes(self, domain, world, weights, teams, failed),
         }
+    }
+
+    /// The observations of lane (team) `lane` of the last run: the same list, bit for bit,
+    /// as [`crate::reward::observe`] finds in its trajectory.
+    pub fn observed(&self, lane: usize) -> &[Observed] {
+        &self.observed[lane]
     }
 
     /// The recorded trajectory of lane (team) `lane` of the last run.
@@ -212,6 +224,54 @@ fn run_lanes(s: &mut LaneRollout, domain: &Domain, world: &World, weights: &[f32
         motion(s, domain, failed);
         s.traj_x[t * n..(t + 1) * n].copy_from_slice(&s.x);
         s.traj_y[t * n..(t + 1) * n].copy_from_slice(&s.y);
+    }
+    observe(s, world, &domain.reward, teams);
+}
+
+/// Finds every (POI, counted state, rover) within the observation radius in every lane:
+/// squared distances and the radius test 16 lanes at a time, square roots only for the few
+/// observers. Each lane's list comes out by POI, then state, then rover, with the distance
+/// [`crate::reward::observe`] computes (the same operations on the same positions).
+#[inline(always)]
+fn observe(s: &mut LaneRollout, world: &World, params: &RewardParams, teams: usize) {
+    let n = s.n_rovers;
+    s.observed.resize_with(LANES, Vec::new);
+    for list in &mut s.observed {
+        list.clear();
+    }
+    s.d2.resize(n, ZERO);
+    s.masks.resize(n, 0);
+    let threshold = radius_threshold(params.observation_radius);
+    let valid = if teams == LANES { u32::MAX } else { (1u32 << teams) - 1 };
+    let states = counted_states(params, s.traj_x.len() / n.max(1));
+    for p in 0..world.n_pois() {
+        let (px, py) = (world.poi_x[p], world.poi_y[p]);
+        for (si, t) in states.clone().enumerate() {
+            let mut any = 0u32;
+            for j in 0..n {
+                let (xs, ys, d2) = (&s.traj_x[t * n + j], &s.traj_y[t * n + j], &mut s.d2[j]);
+                let mut mask = 0u32;
+                for l in 0..LANES {
+                    let (dx, dy) = (xs[l] - px, ys[l] - py);
+                    d2[l] = dx * dx + dy * dy;
+                    mask |= ((d2[l] < threshold) as u32) << l;
+                }
+                s.masks[j] = mask;
+                any |= mask;
+            }
+            if any & valid == 0 {
+                continue;
+            }
+            for j in 0..n {
+                let mut mask = s.masks[j] & valid;
+                while mask != 0 {
+                    let l = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    let distance = s.d2[j][l].sqrt();
+                    s.observed[l].push(Observed { poi: p as u32, state: si as u32, rover: j as u32, distance });
+                }
+            }
+        }
     }
 }
 

@@ -1,6 +1,11 @@
 //! G, D and D++ on a recorded trajectory (SPEC sections 2-3), the fast path.
 //!
-//! One pass over the trajectory builds, for every (POI, counted state), the closest
+//! The input is the list of observations: every (POI, counted state, rover) within the
+//! observation radius, with its distance ([`Observed`]). [`RewardEngine::score`] finds them
+//! in a trajectory; the lane kernel finds them for 16 teams at once with SIMD compares
+//! ([`RewardEngine::score_observed`]), so pairs outside the radius cost nothing here.
+//!
+//! One pass over the observations builds, for every (POI, counted state), the closest
 //! `req[tau] + 1` observers of each type (clamped distance and rover id) and the observer
 //! counts, and for every rover the list of (POI, state) pairs it observes. Then:
 //! - `G(z)` is the sum over POIs of the time aggregate of the per-state observation values.
@@ -33,6 +38,60 @@ impl PoiView<'_> {
 
     pub fn is_empty(&self) -> bool {
         self.x.is_empty()
+    }
+}
+
+/// One rover within the observation radius of one POI at one counted state.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Observed {
+    pub poi: u32,
+    /// Index into the counted states ([`counted_states`]), not the time step.
+    pub state: u32,
+    pub rover: u32,
+    /// `sqrt(dx^2 + dy^2)`, not yet clamped to `d_min`.
+    pub distance: f32,
+}
+
+/// The states the time aggregation counts, as a range of time steps of a trajectory with
+/// `n_states` states (`t = 0..=T`).
+pub fn counted_states(params: &RewardParams, n_states: usize) -> std::ops::Range<usize> {
+    let last = n_states - 1;
+    match params.time_aggregation {
+        TimeAggregation::Final => last..last + 1,
+        TimeAggregation::Max | TimeAggregation::Sum => (if params.include_initial { 0 } else { 1 })..last + 1,
+    }
+}
+
+/// The smallest `s` with `sqrt(s) >= radius` (`sqrt` correctly rounded, so monotone): for
+/// every `d2`, `d2 < radius_threshold(radius)` exactly when `d2.sqrt() < radius`. Lets SIMD
+/// code test the radius on squared distances and take square roots of observers only.
+pub fn radius_threshold(radius: f32) -> f32 {
+    let mut s = radius * radius;
+    while s > 0.0 && s.next_down().sqrt() >= radius {
+        s = s.next_down();
+    }
+    while s.sqrt() < radius {
+        s = s.next_up();
+    }
+    s
+}
+
+/// Appends the observations of `traj` to `out`, in the order [`RewardEngine::score_observed`]
+/// needs: by POI, then counted state, then rover.
+pub fn observe(pois: PoiView<'_>, traj: &Trajectory, params: &RewardParams, out: &mut Vec<Observed>) {
+    let states = counted_states(params, traj.n_states);
+    for p in 0..pois.len() {
+        let (px, py) = (pois.x[p], pois.y[p]);
+        for (si, t) in states.clone().enumerate() {
+            let (xs, ys) = traj.state(t);
+            for j in 0..traj.n_rovers {
+                let (dx, dy) = (xs[j] - px, ys[j] - py);
+                let distance = (dx * dx + dy * dy).sqrt();
+                if distance < params.observation_radius {
+                    out.push(Observed { poi: p as u32, state: si as u32, rover: j as u32, distance });
+                }
+            }
+        }
     }
 }
 
@@ -69,8 +128,8 @@ pub struct RewardEngine {
     /// Start of each type's slots within one (POI, state) block.
     slot_start: Vec<usize>,
     slots: usize,
-    /// The counted states.
-    states: Vec<usize>,
+    /// Number of counted states.
+    n_states: usize,
     /// Per (POI, state): closest observers of each type, ascending.
     top_distance: Vec<f32>,
     top_rover: Vec<u32>,
@@ -90,6 +149,7 @@ pub struct RewardEngine {
     capped: Vec<u32>,
     cache_keys: Vec<u32>,
     cache_values: Vec<f32>,
+    observed: Vec<Observed>,
 }
 
 impl RewardEngine {
@@ -109,11 +169,33 @@ impl RewardEngine {
         kind: RewardKind,
         out: &mut [AgentOutcome],
     ) -> f32 {
-        let n = traj.n_rovers;
-        debug_assert_eq!(rover_types.len(), n);
+        let mut observed = std::mem::take(&mut self.observed);
+        observed.clear();
+        observe(pois, traj, params, &mut observed);
+        let n_counted = counted_states(params, traj.n_states).len();
+        let g = self.score_observed(pois, n_counted, &observed, rover_types, params, kind, out);
+        self.observed = observed;
+        g
+    }
+
+    /// [`RewardEngine::score`] from the observations of a trajectory (as [`observe`] lists
+    /// them: by POI, then state, then rover) with `n_counted` counted states. The team is
+    /// `rover_types.len()` rovers.
+    #[allow(clippy::too_many_arguments)]
+    pub fn score_observed(
+        &mut self,
+        pois: PoiView<'_>,
+        n_counted: usize,
+        observed: &[Observed],
+        rover_types: &[u8],
+        params: &RewardParams,
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> f32 {
+        let n = rover_types.len();
         debug_assert_eq!(out.len(), n);
         debug_assert!(rover_types.iter().all(|&t| (t as usize) < params.n_types()));
-        let g = self.build(pois, traj, rover_types, params);
+        let g = self.build(pois, n_counted, observed, rover_types, params);
         for (i, agent) in out.iter_mut().enumerate() {
             *agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
             if kind == RewardKind::G || self.sightings[i].is_empty() {
@@ -137,8 +219,15 @@ impl RewardEngine {
     }
 
     /// Builds the observer lists and returns `G(z)`.
-    fn build(&mut self, pois: PoiView<'_>, traj: &Trajectory, rover_types: &[u8], params: &RewardParams) -> f32 {
-        let n = traj.n_rovers;
+    fn build(
+        &mut self,
+        pois: PoiView<'_>,
+        n_states: usize,
+        observed: &[Observed],
+        rover_types: &[u8],
+        params: &RewardParams,
+    ) -> f32 {
+        let n = rover_types.len();
         let n_types = params.n_types();
         self.requirements.clear();
         self.requirements.extend_from_slice(&params.requirements);
@@ -149,21 +238,15 @@ impl RewardEngine {
             slots += need as usize + 1;
         }
         self.slots = slots;
-        self.states.clear();
-        let last = traj.n_states - 1;
-        match params.time_aggregation {
-            TimeAggregation::Final => self.states.push(last),
-            TimeAggregation::Max | TimeAggregation::Sum => {
-                let first = if params.include_initial { 0 } else { 1 };
-                self.states.extend(first..=last);
-            }
-        }
-        let n_states = self.states.len();
+        self.n_states = n_states;
         let blocks = pois.len() * n_states;
         self.top_distance.resize(blocks * slots, 0.0);
         self.top_rover.resize(blocks * slots, 0);
         self.count.clear();
         self.count.resize(blocks * n_types, 0);
+        // A block nobody observes scores 0: some type needs an observer (validation) and has
+        // none.
+        self.base_obs.clear();
         self.base_obs.resize(blocks, 0.0);
         self.base_poi.resize(pois.len(), 0.0);
         self.sightings.resize_with(n, Vec::new);
@@ -175,34 +258,31 @@ impl RewardEngine {
         for &ty in rover_types {
             self.composition[ty as usize] += 1;
         }
-        let radius = params.observation_radius;
-        for p in 0..pois.len() {
-            let (px, py) = (pois.x[p], pois.y[p]);
-            for (si, &t) in self.states.iter().enumerate() {
-                let block = p * n_states + si;
-                let (xs, ys) = traj.state(t);
-                for j in 0..n {
-                    let (dx, dy) = (xs[j] - px, ys[j] - py);
-                    let distance = (dx * dx + dy * dy).sqrt();
-                    if distance < radius {
-                        let distance = distance.max(params.min_distance);
-                        let ty = rover_types[j] as usize;
-                        let counted = &mut self.count[block * n_types + ty];
-                        let len = (*counted as usize).min(self.requirements[ty] as usize + 1);
-                        *counted += 1;
-                        let start = block * slots + self.slot_start[ty];
-                        insert_sorted(
-                            &mut self.top_distance[start..start + self.requirements[ty] as usize + 1],
-                            &mut self.top_rover[start..start + self.requirements[ty] as usize + 1],
-                            len,
-                            distance,
-                            j as u32,
-                        );
-                        self.sightings[j].push(Sighting { poi: p as u32, state: si as u32, distance });
-                    }
-                }
-                self.base_obs[block] = self.observation(block, pois.value[p], params, Change::None);
+        let mut k = 0;
+        while k < observed.len() {
+            let (p, si) = (observed[k].poi as usize, observed[k].state as usize);
+            let block = p * n_states + si;
+            while k < observed.len() && observed[k].poi as usize == p && observed[k].state as usize == si {
+                let Observed { rover: j, distance, .. } = observed[k];
+                let distance = distance.max(params.min_distance);
+                let ty = rover_types[j as usize] as usize;
+                let counted = &mut self.count[block * n_types + ty];
+                let len = (*counted as usize).min(self.requirements[ty] as usize + 1);
+                *counted += 1;
+                let start = block * slots + self.slot_start[ty];
+                insert_sorted(
+                    &mut self.top_distance[start..start + self.requirements[ty] as usize + 1],
+                    &mut self.top_rover[start..start + self.requirements[ty] as usize + 1],
+                    len,
+                    distance,
+                    j,
+                );
+                self.sightings[j as usize].push(Sighting { poi: p as u32, state: si as u32, distance });
+                k += 1;
             }
+            self.base_obs[block] = self.observation(block, pois.value[p], params, Change::None);
+        }
+        for p in 0..pois.len() {
             let values = &self.base_obs[p * n_states..(p + 1) * n_states];
             self.base_poi[p] = aggregate_time(params.time_aggregation, values.iter().copied());
         }
@@ -284,7 +364,7 @@ impl RewardEngine {
 
     /// `G(z')` for the team changed by `change` applied wherever rover `i` observes.
     fn counterfactual(&mut self, i: usize, pois: PoiView<'_>, params: &RewardParams, change: Change<'_>) -> f32 {
-        let n_states = self.states.len();
+        let n_states = self.n_states;
         let mut scratch = std::mem::take(&mut self.scratch_poi);
         scratch.clear();
         scratch.extend_from_slice(&self.base_poi);
@@ -424,6 +504,23 @@ fn aggregate_time(aggregation: TimeAggregation, values: impl Iterator<Item = f32
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn radius_threshold_is_the_square_root_test() {
+        for radius in [4.0f32, 1.0, 0.3, 3.7, 1e-3, 17.25, 2.5e9, 1e-19] {
+            let threshold = radius_threshold(radius);
+            assert!(threshold.sqrt() >= radius && threshold.next_down().sqrt() < radius, "radius {radius}");
+            let mut d2 = radius * radius;
+            for _ in 0..300 {
+                d2 = d2.next_down();
+            }
+            for _ in 0..600 {
+                assert_eq!(d2 < threshold, d2.sqrt() < radius, "radius {radius}, d2 {d2}");
+                d2 = d2.next_up();
+            }
+        }
+        assert!(!(f32::NAN < radius_threshold(4.0)));
+    }
 
     #[test]
     fn insert_sorted_keeps_the_smallest_in_order() {

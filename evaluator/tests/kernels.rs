@@ -3,8 +3,9 @@
 use rand::RngExt;
 use rand_distr::StandardNormal;
 use stepstone_evaluator::kernel::{Kernel, LANES, LaneRollout};
+use stepstone_evaluator::reward::observe;
 use stepstone_evaluator::rollout::Rollout;
-use stepstone_evaluator::{Batch, Evaluator, Trajectory, World};
+use stepstone_evaluator::{Batch, Evaluator, PoiView, Trajectory, World};
 use stepstone_shared::rng::{Stream, stream_rng};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -27,6 +28,7 @@ const SETTINGS: &[&str] = &[
 
 #[test]
 fn lane_trajectories_equal_the_scalar_rollout_bit_for_bit() {
+    let mut observations = 0;
     for (s, text) in SETTINGS.iter().enumerate() {
         let d = Domain::from_toml(text).unwrap();
         let world = World::generate(&d, s as u64);
@@ -47,10 +49,17 @@ fn lane_trajectories_equal_the_scalar_rollout_bit_for_bit() {
                     let eb: Vec<u32> = expected.x.iter().chain(&expected.y).map(|v| v.to_bits()).collect();
                     let gb: Vec<u32> = got.x.iter().chain(&got.y).map(|v| v.to_bits()).collect();
                     assert_eq!(eb, gb, "setting {s}, kernel {}, lane {l}, scale {scale}", kernel.name());
+                    // The kernel's SIMD observation pass finds what `observe` finds.
+                    let mut observed = Vec::new();
+                    let pois = PoiView { x: &world.poi_x, y: &world.poi_y, value: &world.poi_value };
+                    observe(pois, &got, &d.reward, &mut observed);
+                    assert_eq!(lanes.observed(l), observed, "setting {s}, kernel {}, lane {l}", kernel.name());
+                    observations += observed.len();
                 }
             }
         }
     }
+    assert!(observations > 1000, "only {observations} observations: the comparison proves little");
 }
 
 #[test]
