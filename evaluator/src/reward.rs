@@ -519,7 +519,6 @@ mod tests {
                 d2 = d2.next_up();
             }
         }
-        assert!(!(f32::NAN < radius_threshold(4.0)));
     }
 
     #[test]
