@@ -32,7 +32,9 @@ fn rollout(c: &mut Criterion) {
     let mut traj = Trajectory::default();
     g.bench_function("scalar", |b| b.iter(|| scalar.run(&d, &world, black_box(&w[..team]), &failed, &mut traj)));
     g.throughput(Throughput::Elements(LANES as u64));
-    for kernel in [Kernel::Baseline, Kernel::Avx2, Kernel::Avx512].into_iter().filter(|k| k.available()) {
+    for kernel in
+        [Kernel::Baseline, Kernel::Portable, Kernel::Avx2, Kernel::Avx512].into_iter().filter(|k| k.available())
+    {
         let mut lanes = LaneRollout::new();
         g.bench_function(format!("lanes/{}", kernel.name()), |b| {
             b.iter(|| lanes.run(kernel, &d, &world, black_box(&w), LANES, &failed))

@@ -69,8 +69,8 @@ impl Evaluator {
         Evaluator::new(domain, World::generate(domain, seed))
     }
 
-    /// The same evaluator running `kernel`; `None` if this CPU cannot run it. Every kernel
-    /// gives the same bits, so this changes speed only.
+    /// The same evaluator running `kernel`; `None` if this CPU cannot run it. The exact
+    /// kernels give the same bits; a fast one gives rollouts within about 1e-6 per step.
     pub fn with_kernel(mut self, kernel: Kernel) -> Option<Evaluator> {
         kernel.available().then(|| {
             self.kernel = kernel;
@@ -99,7 +99,7 @@ impl Evaluator {
     pub fn check(&self, batch: &Batch<'_>, out_len: usize) -> Result<usize, BatchError> {
         let n = self.domain.n_rovers();
         let per_team = self.team_len();
-        if batch.weights.len() % per_team != 0 {
+        if !batch.weights.len().is_multiple_of(per_team) {
             return Err(BatchError::RaggedWeights { len: batch.weights.len(), per_team });
         }
         if batch.failed.len() != n {
@@ -119,20 +119,46 @@ impl Evaluator {
     /// Evaluates every team of `batch` into `out` (`teams x n_rovers`).
     pub fn evaluate(&mut self, batch: &Batch<'_>, out: &mut [AgentOutcome]) -> Result<(), BatchError> {
         self.check(batch, out.len())?;
+        self.run(batch, out, None);
+        Ok(())
+    }
+
+    /// Like [`Evaluator::evaluate`], and records every team's trajectory into `trajectories`
+    /// (one per team, reusing its buffers). The same rewards, bit for bit.
+    pub fn evaluate_recording(
+        &mut self,
+        batch: &Batch<'_>,
+        out: &mut [AgentOutcome],
+        trajectories: &mut Vec<Trajectory>,
+    ) -> Result<(), BatchError> {
+        let teams = self.check(batch, out.len())?;
+        trajectories.resize_with(teams, Trajectory::default);
+        self.run(batch, out, Some(trajectories));
+        Ok(())
+    }
+
+    /// Evaluates a checked batch with this evaluator's kernel.
+    fn run(&mut self, batch: &Batch<'_>, out: &mut [AgentOutcome], mut record: Option<&mut [Trajectory]>) {
         let n = self.domain.n_rovers();
+        let team_len = self.team_len();
         if self.kernel == Kernel::Scalar {
-            for (weights, agents) in batch.weights.chunks_exact(self.team_len()).zip(out.chunks_exact_mut(n)) {
+            for (t, (weights, agents)) in batch.weights.chunks_exact(team_len).zip(out.chunks_exact_mut(n)).enumerate()
+            {
                 self.evaluate_team(weights, batch.failed, batch.kind, agents);
+                if let Some(trajectories) = record.as_deref_mut() {
+                    trajectories[t].clone_from(&self.trajectory);
+                }
             }
-            return Ok(());
+            return;
         }
-        let group = LANES * self.team_len();
-        for (weights, agents) in batch.weights.chunks(group).zip(out.chunks_mut(LANES * n)) {
-            let teams = weights.len() / self.team_len();
+        let n_counted = counted_states(&self.domain.reward, self.domain.n_states()).len();
+        let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
+        let mut teams = 0;
+        for (g, (weights, agents)) in batch.weights.chunks(LANES * team_len).zip(out.chunks_mut(LANES * n)).enumerate()
+        {
+            teams = weights.len() / team_len;
             self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
-            let n_counted = counted_states(&self.domain.reward, self.domain.n_states()).len();
             for (lane, team_out) in agents.chunks_exact_mut(n).enumerate() {
-                let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
                 self.rewards.score_observed(
                     pois,
                     n_counted,
@@ -142,9 +168,15 @@ impl Evaluator {
                     batch.kind,
                     team_out,
                 );
+                if let Some(trajectories) = record.as_deref_mut() {
+                    self.lanes.trajectory(lane, &mut trajectories[g * LANES + lane]);
+                }
             }
         }
-        Ok(())
+        if teams > 0 {
+            // What [`Evaluator::trajectory`] promises: the last team's, once per batch.
+            self.lanes.trajectory(teams - 1, &mut self.trajectory);
+        }
     }
 
     /// Evaluates one team (weights already checked) with the scalar rollout; the trajectory
@@ -159,26 +191,6 @@ impl Evaluator {
         self.rollout.run(&self.domain, &self.world, weights, failed, &mut self.trajectory);
         let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
         self.rewards.score(pois, &self.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
-    }
-
-    /// Like [`Evaluator::evaluate`], and records every team's trajectory into `trajectories`
-    /// (one per team, reusing its buffers). The same rewards, bit for bit.
-    pub fn evaluate_recording(
-        &mut self,
-        batch: &Batch<'_>,
-        out: &mut [AgentOutcome],
-        trajectories: &mut Vec<Trajectory>,
-    ) -> Result<(), BatchError> {
-        let teams = self.check(batch, out.len())?;
-        let n = self.domain.n_rovers();
-        trajectories.resize_with(teams, Trajectory::default);
-        for ((weights, agents), traj) in
-            batch.weights.chunks_exact(self.team_len()).zip(out.chunks_exact_mut(n)).zip(trajectories.iter_mut())
-        {
-            self.evaluate_team(weights, batch.failed, batch.kind, agents);
-            traj.clone_from(&self.trajectory);
-        }
-        Ok(())
     }
 
     /// The trajectory of the last team evaluated.

@@ -1,48 +1,58 @@
 //! The lane kernel: up to [`LANES`] teams of one world roll out together, one team per SIMD
 //! lane, so every instruction serves 16 teams (the layout vectorised simulators use).
 //!
-//! Only correctly rounded operations are used ([`crate::math`]), in the same order as the
-//! scalar rollout in [`crate::rollout`], so every variant (AVX-512, AVX2, baseline x86-64 or
-//! aarch64) gives the same bits as the scalar rollout on every machine; the variants differ
-//! only in how wide the compiler may make the vectors. The best one is picked at run time.
+//! One body, generic over its arithmetic ([`crate::lanemath`]):
+//! - exact ([`Kernel::Portable`], [`Kernel::Baseline`]): only correctly rounded operations,
+//!   in the scalar rollout's order, so they give the scalar rollout's bits on every machine;
+//!   `portable` compiles the body for the widest vectors the CPU has, `baseline` for the
+//!   architecture's baseline (SSE2, NEON);
+//! - fast ([`Kernel::Avx512`], [`Kernel::Avx2`]): estimate-and-refine reciprocals and square
+//!   roots, FMA; deterministic on one CPU model, within about 1e-6 of the exact step.
+//!
+//! The best one this CPU runs is picked at run time.
 
 // Index loops over `0..LANES` are the shape the vectoriser turns into SIMD.
 #![allow(clippy::needless_range_loop)]
 
 use stepstone_shared::{Domain, RewardParams, WorldBounds};
 
-use crate::math::{select, sigmoid_lanes};
+pub use crate::lanemath::LANES;
+#[cfg(target_arch = "x86_64")]
+use crate::lanemath::{Avx2Fast, Avx512Fast, ExactAvx512};
+use crate::lanemath::{Exact, LaneMath, Lanes};
+use crate::math::select;
 use crate::reward::{Observed, counted_states, radius_threshold};
 use crate::rollout::{MIN_TURN_STEP, N_INPUTS, N_OUTPUTS};
 use crate::trajectory::Trajectory;
 use crate::world::World;
 
-/// Teams per lane group.
-pub const LANES: usize = 16;
-type Lanes = [f32; LANES];
 const ZERO: Lanes = [0.0; LANES];
 
 /// Which rollout code runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Kernel {
-    /// One team at a time, plain scalar code.
+    /// One team at a time, plain scalar code (exact).
     Scalar,
-    /// The lane kernel with the architecture's baseline vectors (SSE2, NEON).
+    /// The exact lane kernel with the architecture's baseline vectors (SSE2, NEON).
     Baseline,
-    /// The lane kernel compiled for AVX2.
+    /// The exact lane kernel with the widest vectors this CPU has: the same bits as `scalar`
+    /// and `baseline` on every machine.
+    Portable,
+    /// The fast lane kernel for AVX2 + FMA.
     Avx2,
-    /// The lane kernel compiled for AVX-512.
+    /// The fast lane kernel for AVX-512.
     Avx512,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 4] = [Kernel::Scalar, Kernel::Baseline, Kernel::Avx2, Kernel::Avx512];
+    pub const ALL: [Kernel; 5] = [Kernel::Scalar, Kernel::Baseline, Kernel::Portable, Kernel::Avx2, Kernel::Avx512];
 
     pub fn name(self) -> &'static str {
         match self {
             Kernel::Scalar => "scalar",
             Kernel::Baseline => "baseline",
+            Kernel::Portable => "portable",
             Kernel::Avx2 => "avx2",
             Kernel::Avx512 => "avx512",
         }
@@ -52,23 +62,42 @@ impl Kernel {
         Kernel::ALL.into_iter().find(|k| k.name() == name)
     }
 
+    /// Whether it uses only correctly rounded operations, so gives the same bits as the scalar
+    /// rollout on every machine.
+    pub fn exact(self) -> bool {
+        matches!(self, Kernel::Scalar | Kernel::Baseline | Kernel::Portable)
+    }
+
     /// Whether this CPU can run it.
     pub fn available(self) -> bool {
         match self {
-            Kernel::Scalar | Kernel::Baseline => true,
+            Kernel::Scalar | Kernel::Baseline | Kernel::Portable => true,
             #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+            Kernel::Avx2 => has_avx2(),
             #[cfg(target_arch = "x86_64")]
-            Kernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            Kernel::Avx512 => has_avx512(),
             #[cfg(not(target_arch = "x86_64"))]
             Kernel::Avx2 | Kernel::Avx512 => false,
         }
     }
 
-    /// The widest kernel this CPU runs.
+    /// The fastest kernel this CPU runs.
     pub fn best() -> Kernel {
-        [Kernel::Avx512, Kernel::Avx2, Kernel::Baseline].into_iter().find(|k| k.available()).unwrap_or(Kernel::Baseline)
+        [Kernel::Avx512, Kernel::Avx2, Kernel::Portable].into_iter().find(|k| k.available()).unwrap_or(Kernel::Portable)
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx2() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512vl")
+        && std::arch::is_x86_feature_detected!("avx512dq")
+        && has_avx2()
 }
 
 /// Scratch of the lane kernel for one domain; reused across groups, so steady state
@@ -116,12 +145,19 @@ impl LaneRollout {
         assert!(teams <= LANES && kernel != Kernel::Scalar && kernel.available());
         match kernel {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `kernel.available()` checked that the CPU has AVX-512F.
-            Kernel::Avx512 => unsafe { run_avx512(self, domain, world, weights, teams, failed) },
+            // SAFETY: `kernel.available()` checked that the CPU has AVX-512F/VL/DQ, AVX2, FMA.
+            Kernel::Avx512 => unsafe { run_fast_avx512(self, domain, world, weights, teams, failed) },
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `kernel.available()` checked that the CPU has AVX2.
-            Kernel::Avx2 => unsafe { run_avx2(self, domain, world, weights, teams, failed) },
-            _ => run_lanes(self, domain, world, weights, teams, failed),
+            // SAFETY: `kernel.available()` checked that the CPU has AVX2 and FMA.
+            Kernel::Avx2 => unsafe { run_fast_avx2(self, domain, world, weights, teams, failed) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: checked just before each call.
+            Kernel::Portable if has_avx512() => unsafe {
+                run_exact_avx512(self, domain, world, weights, teams, failed)
+            },
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Portable if has_avx2() => unsafe { run_exact_avx2(self, domain, world, weights, teams, failed) },
+            _ => run_lanes::<Exact>(self, domain, world, weights, teams, failed),
         }
     }
 
@@ -145,41 +181,45 @@ impl LaneRollout {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2")]
-unsafe fn run_avx512(
-    s: &mut LaneRollout,
-    domain: &Domain,
-    world: &World,
-    weights: &[f32],
-    teams: usize,
-    failed: &[bool],
-) {
-    run_lanes(s, domain, world, weights, teams, failed)
+/// Entry points: the generic body compiled with each feature set.
+macro_rules! entry {
+    ($name:ident, $math:ty, $features:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(
+            s: &mut LaneRollout,
+            domain: &Domain,
+            world: &World,
+            weights: &[f32],
+            teams: usize,
+            failed: &[bool],
+        ) {
+            run_lanes::<$math>(s, domain, world, weights, teams, failed)
+        }
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn run_avx2(
-    s: &mut LaneRollout,
-    domain: &Domain,
-    world: &World,
-    weights: &[f32],
-    teams: usize,
-    failed: &[bool],
-) {
-    run_lanes(s, domain, world, weights, teams, failed)
-}
+entry!(run_fast_avx512, Avx512Fast, "avx512f,avx512vl,avx512dq,avx2,fma");
+entry!(run_fast_avx2, Avx2Fast, "avx2,fma");
+entry!(run_exact_avx512, ExactAvx512, "avx512f,avx512vl,avx512dq,avx2");
+entry!(run_exact_avx2, Exact, "avx2");
 
 /// The body every variant compiles; `inline(always)` so it takes the caller's target features.
 #[inline(always)]
-fn run_lanes(s: &mut LaneRollout, domain: &Domain, world: &World, weights: &[f32], teams: usize, failed: &[bool]) {
+fn run_lanes<M: LaneMath>(
+    s: &mut LaneRollout,
+    domain: &Domain,
+    world: &World,
+    weights: &[f32],
+    teams: usize,
+    failed: &[bool],
+) {
     let n = world.n_rovers();
     let nw = domain.n_weights();
     let hidden = domain.hidden;
     s.n_rovers = n;
+    // Every buffer below is overwritten before it is read: resized, not cleared.
     for v in [&mut s.x, &mut s.y, &mut s.cos, &mut s.sin] {
-        v.clear();
         v.resize(n, ZERO);
     }
     s.weights.resize(n * nw, ZERO);
@@ -187,27 +227,11 @@ fn run_lanes(s: &mut LaneRollout, domain: &Domain, world: &World, weights: &[f32
     s.hidden.resize(hidden, ZERO);
     s.outputs.resize(n * N_OUTPUTS, ZERO);
     s.pair_inv.resize(n * n, ZERO);
-    s.traj_x.clear();
     s.traj_x.resize(domain.n_states() * n, ZERO);
-    s.traj_y.clear();
     s.traj_y.resize(domain.n_states() * n, ZERO);
-    // Transpose the weights: lane l of row (j, w) is team l's weight w of rover j. Lanes past
-    // `teams` keep zero weights and are never read back.
-    // Row by row (contiguous stores, strided loads): a scatter per team was 17% of the kernel.
-    let team_len = n * nw;
-    if teams == LANES {
-        for (r, row) in s.weights.iter_mut().enumerate() {
-            for l in 0..LANES {
-                row[l] = weights[l * team_len + r];
-            }
-        }
-    } else {
-        for (r, row) in s.weights.iter_mut().enumerate() {
-            for l in 0..LANES {
-                row[l] = if l < teams { weights[l * team_len + r] } else { 0.0 };
-            }
-        }
-    }
+    // Lane l of row (j, w) is team l's weight w of rover j. Lanes past `teams` keep zero
+    // weights and are never read back.
+    M::transpose(&weights[..teams * n * nw], n * nw, &mut s.weights);
     for j in 0..n {
         let (c, sn) = ((world.start_heading[j] as f64).cos() as f32, (world.start_heading[j] as f64).sin() as f32);
         s.x[j] = [world.start_x[j]; LANES];
@@ -219,13 +243,13 @@ fn run_lanes(s: &mut LaneRollout, domain: &Domain, world: &World, weights: &[f32
     s.traj_y[..n].copy_from_slice(&s.y);
     let d_min = domain.reward.min_distance;
     for t in 1..=domain.steps {
-        sense(s, world, d_min);
-        forward(s, hidden, nw);
-        motion(s, domain, failed);
+        sense::<M>(s, world, d_min);
+        forward::<M>(s, hidden, nw);
+        motion::<M>(s, domain, failed);
         s.traj_x[t * n..(t + 1) * n].copy_from_slice(&s.x);
         s.traj_y[t * n..(t + 1) * n].copy_from_slice(&s.y);
     }
-    observe(s, world, &domain.reward, teams);
+    observe::<M>(s, world, &domain.reward, teams);
 }
 
 /// Finds every (POI, counted state, rover) within the observation radius in every lane:
@@ -233,7 +257,7 @@ fn run_lanes(s: &mut LaneRollout, domain: &Domain, world: &World, weights: &[f32
 /// observers. Each lane's list comes out by POI, then state, then rover, with the distance
 /// [`crate::reward::observe`] computes (the same operations on the same positions).
 #[inline(always)]
-fn observe(s: &mut LaneRollout, world: &World, params: &RewardParams, teams: usize) {
+fn observe<M: LaneMath>(s: &mut LaneRollout, world: &World, params: &RewardParams, teams: usize) {
     let n = s.n_rovers;
     s.observed.resize_with(LANES, Vec::new);
     for list in &mut s.observed {
@@ -249,13 +273,16 @@ fn observe(s: &mut LaneRollout, world: &World, params: &RewardParams, teams: usi
         for (si, t) in states.clone().enumerate() {
             let mut any = 0u32;
             for j in 0..n {
-                let (xs, ys, d2) = (&s.traj_x[t * n + j], &s.traj_y[t * n + j], &mut s.d2[j]);
-                let mut mask = 0u32;
+                // Into locals first: stores into `s.d2` might alias the trajectory for all the
+                // compiler knows, and that kept this loop scalar.
+                let (xs, ys) = (&s.traj_x[t * n + j], &s.traj_y[t * n + j]);
+                let mut d2 = ZERO;
                 for l in 0..LANES {
                     let (dx, dy) = (xs[l] - px, ys[l] - py);
                     d2[l] = dx * dx + dy * dy;
-                    mask |= ((d2[l] < threshold) as u32) << l;
                 }
+                let mask = M::below(d2, threshold);
+                s.d2[j] = d2;
                 s.masks[j] = mask;
                 any |= mask;
             }
@@ -293,17 +320,18 @@ fn add_quadrant(acc: &mut [Lanes], u: &Lanes, v: &Lanes, value: &Lanes) {
 }
 
 #[inline(always)]
-fn sense(s: &mut LaneRollout, world: &World, d_min: f32) {
+fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
     let n = s.n_rovers;
     // Every rover pair once: the distance is the same both ways (the differences are exact
     // negations), so the scalar rollout's per-direction value is reproduced bit for bit.
     for j in 0..n {
         for k in j + 1..n {
-            let mut inv = ZERO;
+            let mut d2 = ZERO;
             for l in 0..LANES {
                 let (rx, ry) = (s.x[k][l] - s.x[j][l], s.y[k][l] - s.y[j][l]);
-                inv[l] = 1.0 / (rx * rx + ry * ry).sqrt().max(d_min);
+                d2[l] = rx * rx + ry * ry;
             }
+            let inv = M::over_distance(1.0, d2, d_min);
             s.pair_inv[j * n + k] = inv;
             s.pair_inv[k * n + j] = inv;
         }
@@ -311,16 +339,16 @@ fn sense(s: &mut LaneRollout, world: &World, d_min: f32) {
     for j in 0..n {
         let (xj, yj, cj, sj) = (s.x[j], s.y[j], s.cos[j], s.sin[j]);
         let mut acc = [ZERO; N_INPUTS];
-        let (u, v, val) = (&mut ZERO.clone(), &mut ZERO.clone(), &mut ZERO.clone());
+        let (u, v, val, d2) = (&mut ZERO.clone(), &mut ZERO.clone(), &mut ZERO.clone(), &mut ZERO.clone());
         for p in 0..world.n_pois() {
             let (px, py, pv) = (world.poi_x[p], world.poi_y[p], world.poi_value[p]);
             for l in 0..LANES {
                 let (rx, ry) = (px - xj[l], py - yj[l]);
-                let len = (rx * rx + ry * ry).sqrt().max(d_min);
-                val[l] = pv / len;
+                d2[l] = rx * rx + ry * ry;
                 u[l] = rx * cj[l] + ry * sj[l];
                 v[l] = ry * cj[l] - rx * sj[l];
             }
+            *val = M::over_distance(pv, *d2, d_min);
             add_quadrant(&mut acc[..4], u, v, val);
         }
         for k in 0..n {
@@ -339,7 +367,7 @@ fn sense(s: &mut LaneRollout, world: &World, d_min: f32) {
 }
 
 #[inline(always)]
-fn forward(s: &mut LaneRollout, hidden: usize, nw: usize) {
+fn forward<M: LaneMath>(s: &mut LaneRollout, hidden: usize, nw: usize) {
     let n = s.n_rovers;
     for j in 0..n {
         let w = &s.weights[j * nw..(j + 1) * nw];
@@ -350,35 +378,22 @@ fn forward(s: &mut LaneRollout, hidden: usize, nw: usize) {
         for (k, h) in s.hidden.iter_mut().enumerate() {
             let mut acc = ZERO;
             for i in 0..N_INPUTS {
-                let (wi, si) = (&w1[k * N_INPUTS + i], &inputs[i]);
-                for l in 0..LANES {
-                    acc[l] += wi[l] * si[l];
-                }
+                acc = M::mul_add(acc, w1[k * N_INPUTS + i], inputs[i]);
             }
-            for l in 0..LANES {
-                h[l] = acc[l] + b1[k][l];
-            }
-            sigmoid_lanes(h);
+            *h = M::sigmoid(M::add(acc, b1[k]));
         }
         for m in 0..N_OUTPUTS {
             let mut acc = ZERO;
             for k in 0..hidden {
-                let (wk, hk) = (&w2[m * hidden + k], &s.hidden[k]);
-                for l in 0..LANES {
-                    acc[l] += wk[l] * hk[l];
-                }
+                acc = M::mul_add(acc, w2[m * hidden + k], s.hidden[k]);
             }
-            let out = &mut s.outputs[j * N_OUTPUTS + m];
-            for l in 0..LANES {
-                out[l] = acc[l] + b2[m][l];
-            }
-            sigmoid_lanes(out);
+            s.outputs[j * N_OUTPUTS + m] = M::sigmoid(M::add(acc, b2[m]));
         }
     }
 }
 
 #[inline(always)]
-fn motion(s: &mut LaneRollout, domain: &Domain, failed: &[bool]) {
+fn motion<M: LaneMath>(s: &mut LaneRollout, domain: &Domain, failed: &[bool]) {
     let reach = 2.0 * domain.max_step;
     let clamp = domain.bounds == WorldBounds::Clamp;
     for j in 0..s.n_rovers {
@@ -387,18 +402,16 @@ fn motion(s: &mut LaneRollout, domain: &Domain, failed: &[bool]) {
         }
         let (o0, o1) = (s.outputs[j * N_OUTPUTS], s.outputs[j * N_OUTPUTS + 1]);
         let (x, y, c, sn) = (&mut s.x[j], &mut s.y[j], &mut s.cos[j], &mut s.sin[j]);
+        let (mut dx, mut dy) = (ZERO, ZERO);
         for l in 0..LANES {
             let dxb = reach * (o0[l] - 0.5);
             let dyb = reach * (o1[l] - 0.5);
-            let dx = dxb * c[l] - dyb * sn[l];
-            let dy = dxb * sn[l] + dyb * c[l];
-            x[l] += dx;
-            y[l] += dy;
-            let len = (dx * dx + dy * dy).sqrt();
-            let turn = len > MIN_TURN_STEP;
-            c[l] = select(turn, dx / len, c[l]);
-            sn[l] = select(turn, dy / len, sn[l]);
+            dx[l] = dxb * c[l] - dyb * sn[l];
+            dy[l] = dxb * sn[l] + dyb * c[l];
+            x[l] += dx[l];
+            y[l] += dy[l];
         }
+        (*c, *sn) = M::turn(dx, dy, MIN_TURN_STEP, *c, *sn);
         if clamp {
             for l in 0..LANES {
                 x[l] = x[l].clamp(0.0, domain.width);

@@ -14,6 +14,7 @@
 
 pub mod evaluate;
 pub mod kernel;
+pub mod lanemath;
 pub mod math;
 pub mod reference;
 pub mod reward;

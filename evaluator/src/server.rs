@@ -164,11 +164,11 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         }
         if last_check.elapsed() > Duration::from_millis(250) {
             last_check = Instant::now();
-            if let Some(pid) = learner {
-                if !process_alive(pid) {
-                    log(&format!("learner {pid} is gone; exiting"));
-                    break;
-                }
+            if let Some(pid) = learner
+                && !process_alive(pid)
+            {
+                log(&format!("learner {pid} is gone; exiting"));
+                break;
             }
             node.try_cleanup_dead_nodes();
         }

@@ -1,11 +1,15 @@
-//! Every lane kernel gives the same bits as the scalar rollout, on every setting.
+//! Every exact lane kernel gives the same bits as the scalar rollout, on every setting; the
+//! fast kernels agree with it step by step from identical states, whole rollouts agree
+//! statistically (chaos), and rewards on their own trajectories are exact.
+
+#![allow(clippy::print_stderr)] // the measured agreement, for the issue note
 
 use rand::RngExt;
 use rand_distr::StandardNormal;
 use stepstone_evaluator::kernel::{Kernel, LANES, LaneRollout};
 use stepstone_evaluator::reward::observe;
 use stepstone_evaluator::rollout::Rollout;
-use stepstone_evaluator::{Batch, Evaluator, PoiView, Trajectory, World};
+use stepstone_evaluator::{Batch, Evaluator, PoiView, RewardEngine, Trajectory, World};
 use stepstone_shared::rng::{Stream, stream_rng};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -38,7 +42,7 @@ fn lane_trajectories_equal_the_scalar_rollout_bit_for_bit() {
             let w = weights(LANES * team, 40 + s as u64, scale);
             let mut failed = vec![false; d.n_rovers()];
             failed[d.n_rovers() / 2] = d.n_rovers() > 2;
-            for kernel in Kernel::ALL.into_iter().filter(|k| *k != Kernel::Scalar && k.available()) {
+            for kernel in Kernel::ALL.into_iter().filter(|k| *k != Kernel::Scalar && k.exact() && k.available()) {
                 let mut lanes = LaneRollout::new();
                 lanes.run(kernel, &d, &world, &w, LANES, &failed);
                 let mut scalar = Rollout::new();
@@ -76,7 +80,28 @@ fn every_kernel_gives_the_same_rewards_for_any_batch_split() {
             let mut e = Evaluator::for_seed(&d, 3).with_kernel(kernel).unwrap();
             let mut out = vec![AgentOutcome::default(); teams * d.n_rovers()];
             e.evaluate(&Batch { weights: &w, failed: &failed, kind: RewardKind::Dpp }, &mut out).unwrap();
-            assert_eq!(bits(&out), bits(&expected), "setting {s}, kernel {}", kernel.name());
+            if kernel.exact() {
+                assert_eq!(bits(&out), bits(&expected), "setting {s}, kernel {}", kernel.name());
+            }
+            // Recording trajectories changes nothing, and each team's rewards are the exact
+            // engine's on the trajectory this kernel produced.
+            let (mut recorded, mut trajectories) = (vec![AgentOutcome::default(); out.len()], Vec::new());
+            e.evaluate_recording(
+                &Batch { weights: &w, failed: &failed, kind: RewardKind::Dpp },
+                &mut recorded,
+                &mut trajectories,
+            )
+            .unwrap();
+            assert_eq!(bits(&recorded), bits(&out), "setting {s}, kernel {} recording", kernel.name());
+            let world = e.world().clone();
+            let pois = PoiView { x: &world.poi_x, y: &world.poi_y, value: &world.poi_value };
+            for (t, traj) in trajectories.iter().enumerate() {
+                let mut want = vec![AgentOutcome::default(); d.n_rovers()];
+                RewardEngine::new().score(pois, traj, &world.rover_types, &d.reward, RewardKind::Dpp, &mut want);
+                let got = &out[t * d.n_rovers()..(t + 1) * d.n_rovers()];
+                assert_eq!(bits(got), bits(&want), "setting {s}, kernel {}, team {t}", kernel.name());
+            }
+            let expected = if kernel.exact() { expected.clone() } else { out.clone() };
             // The same teams in batches of 5: the same bits.
             let team = d.n_rovers() * d.n_weights();
             let mut split = vec![AgentOutcome::default(); teams * d.n_rovers()];
@@ -93,5 +118,120 @@ fn best_kernel_is_available_and_names_round_trip() {
     assert!(Kernel::best().available());
     for k in Kernel::ALL {
         assert_eq!(Kernel::from_name(k.name()), Some(k));
+    }
+}
+
+fn fast_kernels() -> Vec<Kernel> {
+    Kernel::ALL.into_iter().filter(|k| !k.exact() && k.available()).collect()
+}
+
+/// Largest absolute difference between two trajectories' positions.
+fn max_difference(a: &Trajectory, b: &Trajectory) -> f32 {
+    a.x.iter().chain(&a.y).zip(b.x.iter().chain(&b.y)).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max)
+}
+
+#[test]
+fn fast_kernels_take_the_scalar_step_from_identical_states() {
+    // One step from many random states (rovers anywhere, random headings): no chaos yet, so
+    // every step must agree closely. Runs of one step from worlds drawn with start boxes the
+    // size of the world put rovers next to POIs and to each other.
+    for kernel in fast_kernels() {
+        let mut worst = 0.0f32;
+        for (s, text) in [
+            "coupling = 3
+steps = 1
+start_box = 30.0",
+            "rovers = [3, 3, 3]
+pois = 15
+steps = 1
+start_box = 30.0
+requirements = [1, 1, 3]",
+        ]
+        .iter()
+        .enumerate()
+        {
+            let d = Domain::from_toml(text).unwrap();
+            let team = d.n_rovers() * d.n_weights();
+            for seed in 0..40u64 {
+                let world = World::generate(&d, seed);
+                let w = weights(LANES * team, 100 + seed, 2.0);
+                let failed = vec![false; d.n_rovers()];
+                let mut lanes = LaneRollout::new();
+                lanes.run(kernel, &d, &world, &w, LANES, &failed);
+                let mut scalar = Rollout::new();
+                for l in 0..LANES {
+                    let (mut expected, mut got) = (Trajectory::default(), Trajectory::default());
+                    scalar.run(&d, &world, &w[l * team..(l + 1) * team], &failed, &mut expected);
+                    lanes.trajectory(l, &mut got);
+                    let diff = max_difference(&expected, &got);
+                    assert!(
+                        diff < 1e-4,
+                        "kernel {}, setting {s}, seed {seed}, lane {l}: step off by {diff}",
+                        kernel.name()
+                    );
+                    worst = worst.max(diff);
+                }
+            }
+        }
+        eprintln!("kernel {}: worst one-step difference {worst:e}", kernel.name());
+        // Not bit-identical (the kernel approximates), but close.
+        assert!(worst > 0.0 && worst < 1e-4, "kernel {}: worst step difference {worst}", kernel.name());
+    }
+}
+
+#[test]
+fn fast_kernel_rollouts_agree_with_the_scalar_rollout_statistically() {
+    // Whole rollouts are chaotic: a 1e-7 difference can move an object across a quadrant
+    // boundary and the paths then part. Most teams must still end where the scalar rollout
+    // ends; measured here: about 97-100% of teams within 1e-3 on the standard setting.
+    let d = Domain::from_toml("coupling = 3").unwrap();
+    let team = d.n_rovers() * d.n_weights();
+    for kernel in fast_kernels() {
+        let (mut close, mut total) = (0, 0);
+        for seed in 0..20u64 {
+            let world = World::generate(&d, seed);
+            let w = weights(LANES * team, 500 + seed, 1.0);
+            let failed = vec![false; d.n_rovers()];
+            let mut lanes = LaneRollout::new();
+            lanes.run(kernel, &d, &world, &w, LANES, &failed);
+            let mut scalar = Rollout::new();
+            for l in 0..LANES {
+                let (mut expected, mut got) = (Trajectory::default(), Trajectory::default());
+                scalar.run(&d, &world, &w[l * team..(l + 1) * team], &failed, &mut expected);
+                lanes.trajectory(l, &mut got);
+                close += (max_difference(&expected, &got) < 1e-3) as usize;
+                total += 1;
+            }
+        }
+        let share = close as f64 / total as f64;
+        eprintln!("kernel {}: {close} of {total} whole rollouts within 1e-3 of the scalar rollout", kernel.name());
+        assert!(share >= 0.9, "kernel {}: only {close} of {total} rollouts agree", kernel.name());
+    }
+}
+
+#[test]
+fn fast_kernels_are_deterministic() {
+    let d = Domain::from_toml("coupling = 3").unwrap();
+    let team = d.n_rovers() * d.n_weights();
+    let w = weights(LANES * team, 9, 1.0);
+    let failed = vec![false; d.n_rovers()];
+    let world = World::generate(&d, 4);
+    for kernel in fast_kernels() {
+        let (mut a, mut b) = (LaneRollout::new(), LaneRollout::new());
+        a.run(kernel, &d, &world, &w, LANES, &failed);
+        b.run(kernel, &d, &world, &w, LANES, &failed);
+        // Team 5 alone, in lane 0 of a partial group: lanes do not interact.
+        let mut alone = LaneRollout::new();
+        alone.run(kernel, &d, &world, &w[5 * team..6 * team], 1, &failed);
+        for l in 0..LANES {
+            let (mut ta, mut tb) = (Trajectory::default(), Trajectory::default());
+            a.trajectory(l, &mut ta);
+            b.trajectory(l, &mut tb);
+            assert_eq!(ta, tb, "kernel {}, lane {l}", kernel.name());
+            if l == 5 {
+                alone.trajectory(0, &mut tb);
+                assert_eq!(ta, tb, "kernel {}: team 5 alone", kernel.name());
+            }
+        }
     }
 }

@@ -62,9 +62,14 @@ fn assert_matches_reference(case: &Case) -> Result<(), TestCaseError> {
     prop_assert!(close(g, g_ref, g_ref), "G {g} vs {g_ref}");
     for (i, (f, r)) in fast.iter().zip(&reference).enumerate() {
         prop_assert!(close(f.d, r.d, g_ref), "rover {i}: D {} vs {}", f.d, r.d);
-        prop_assert_eq!(f.c, r.c, "rover {}: c (fast {:?}, reference {:?})", i, f, r);
+        // `c_i` is exact, except at a tie: where the exact D++ equals D, the strict `D++ > D`
+        // of Algorithm 3 is decided by rounding (seen: the f64 reference 2e-16 above D).
+        let tie = close(r.dpp as f32, r.d, g_ref) && close(f.dpp, f.d as f64, g_ref);
+        if !tie {
+            prop_assert_eq!(f.c, r.c, "rover {}: c (fast {:?}, reference {:?})", i, f, r);
+        }
         prop_assert!(close(f.dpp, r.dpp, g_ref), "rover {i}: Dpp {} vs {}", f.dpp, r.dpp);
-        prop_assert_eq!(f.g_calls, r.c + 3);
+        prop_assert_eq!(f.g_calls, f.c + 3);
     }
     // Asking for less gives the same numbers for what was asked.
     let (_, only_d) = case.fast(RewardKind::D);

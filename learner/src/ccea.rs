@@ -249,10 +249,10 @@ impl<'a> Trial<'a> {
     /// evaluation's memory), evaluate, measure the champion team, select the next parents.
     pub fn step(&mut self) -> anyhow::Result<GenerationStats> {
         let g = self.generation;
-        if let Some(plan) = self.failures {
-            if g >= plan.generation {
-                self.failed.copy_from_slice(&self.failed_plan);
-            }
+        if let Some(plan) = self.failures
+            && g >= plan.generation
+        {
+            self.failed.copy_from_slice(&self.failed_plan);
         }
         let k = self.population.parents;
         self.population.form_teams(g, &mut self.order);

@@ -82,7 +82,7 @@ impl Client {
     /// Evaluates `teams x agents x weights_per_agent` weights; outcomes land in `out`.
     pub fn evaluate(&mut self, weights: &[f32], kind: RewardKind, out: &mut Vec<AgentOutcome>) -> anyhow::Result<()> {
         let team_len = self.agents * self.weights_per_agent;
-        if team_len == 0 || weights.len() % team_len != 0 {
+        if team_len == 0 || !weights.len().is_multiple_of(team_len) {
             bail!("weights: {} numbers is not a whole number of teams of {team_len}", weights.len());
         }
         let teams = weights.len() / team_len;

@@ -260,14 +260,14 @@ impl ProcessPool {
             ServiceNames::new(&options.service.clone().unwrap_or_else(fresh_service_name)).map_err(|e| anyhow!(e))?;
         clean_stale_files();
         let need = options.sizing.total_bytes();
-        if let Some(free) = shm_free_bytes() {
-            if free < need {
-                bail!(
-                    "out of shared memory: the evaluator services need up to {} MiB in /dev/shm but only {} MiB are free; enlarge /dev/shm or lower the batch size",
-                    need >> 20,
-                    free >> 20
-                );
-            }
+        if let Some(free) = shm_free_bytes()
+            && free < need
+        {
+            bail!(
+                "out of shared memory: the evaluator services need up to {} MiB in /dev/shm but only {} MiB are free; enlarge /dev/shm or lower the batch size",
+                need >> 20,
+                free >> 20
+            );
         }
         if options.processes > options.sizing.max_evaluators {
             bail!("--workers: at most {} evaluator processes", options.sizing.max_evaluators);
@@ -481,12 +481,12 @@ fn lose_evaluator(state: &mut State, pid: u32) {
     }
     let mut lost = 0;
     for pending in state.pending.values_mut() {
-        if let Pending::Waiting { target, waiter } = pending {
-            if *target == pid {
-                waiter.unpark();
-                *pending = Pending::Lost;
-                lost += 1;
-            }
+        if let Pending::Waiting { target, waiter } = pending
+            && *target == pid
+        {
+            waiter.unpark();
+            *pending = Pending::Lost;
+            lost += 1;
         }
     }
     state.in_flight = state.in_flight.saturating_sub(lost);
@@ -665,7 +665,7 @@ impl Session for PoolSession {
         out: &mut [AgentOutcome],
     ) -> anyhow::Result<()> {
         let team_len = self.team_len();
-        if weights.len() % team_len != 0 {
+        if !weights.len().is_multiple_of(team_len) {
             bail!("batch shape does not match the domain");
         }
         if let Some(k) = weights.iter().position(|w| !w.is_finite()) {
@@ -776,7 +776,10 @@ impl Session for PoolSession {
 
     fn rollout(&mut self, team: &[f32], failed: &[bool]) -> anyhow::Result<Trajectory> {
         // Paths are drawn once per run: computed here, not worth a protocol message.
-        let mut e = stepstone_evaluator::Evaluator::new(&self.domain, self.world.clone());
+        // With the kernel the spawned evaluators run, so the path is the one they score.
+        let mut e = stepstone_evaluator::Evaluator::new(&self.domain, self.world.clone())
+            .with_kernel(self.shared.options.kernel)
+            .ok_or_else(|| anyhow!("kernel {} does not run on this CPU", self.shared.options.kernel.name()))?;
         let mut out = vec![AgentOutcome::default(); self.domain.n_rovers()];
         e.evaluate(&stepstone_evaluator::Batch { weights: team, failed, kind: RewardKind::G }, &mut out)?;
         Ok(e.trajectory().clone())

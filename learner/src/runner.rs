@@ -81,7 +81,7 @@ pub fn units(experiment: &Experiment) -> Vec<Unit> {
 
 /// Whether step `s` of `length` is recorded.
 pub fn recorded(s: u32, length: u32, every: u32) -> bool {
-    s % every == 0 || s + 1 == length
+    s.is_multiple_of(every) || s + 1 == length
 }
 
 /// Keeps every `every`-th point of a curve (and the last), with the mean `c_i` of the steps

@@ -1,0 +1,417 @@
+//! The arithmetic the lane kernel is generic over: [`Exact`] (correctly rounded operations
+//! only, the scalar rollout's bits on every machine) and, on x86-64, the fast variants
+//! [`Avx512Fast`] and [`Avx2Fast`] (reciprocal and reciprocal-square-root estimates refined by
+//! one Newton step, fused multiply-add, a `2^x` polynomial: about 1e-7 relative error,
+//! deterministic on one CPU model but not specified bit for bit across vendors).
+//!
+//! Every method works on whole lane arrays. The fast ones use `core::arch` intrinsics in
+//! `#[inline(always)]` bodies: they are only ever inlined into the kernel entry points
+//! compiled with the matching `#[target_feature]`, never called on their own.
+
+// Index loops over `0..LANES` are the shape the vectoriser turns into SIMD.
+#![allow(clippy::needless_range_loop)]
+
+use crate::math::{select, sigmoid_lanes};
+
+/// Teams per lane group.
+pub const LANES: usize = 16;
+pub type Lanes = [f32; LANES];
+
+/// Lane-wise operations of the rollout. The provided methods are the exact ones (correctly
+/// rounded operations in the scalar rollout's order); the fast variants override the
+/// arithmetic, and every wide variant overrides the data movement ([`LaneMath::transpose`],
+/// [`LaneMath::below`]) with the same results.
+pub trait LaneMath {
+    /// `value / max(sqrt(d2), d_min)`.
+    #[inline(always)]
+    fn over_distance(value: f32, d2: Lanes, d_min: f32) -> Lanes {
+        std::array::from_fn(|l| value / d2[l].sqrt().max(d_min))
+    }
+
+    /// `acc + w * x`.
+    #[inline(always)]
+    fn mul_add(acc: Lanes, w: Lanes, x: Lanes) -> Lanes {
+        std::array::from_fn(|l| acc[l] + w[l] * x[l])
+    }
+
+    /// `a + b`.
+    #[inline(always)]
+    fn add(a: Lanes, b: Lanes) -> Lanes {
+        std::array::from_fn(|l| a[l] + b[l])
+    }
+
+    /// `1 / (1 + exp(-v))`.
+    #[inline(always)]
+    fn sigmoid(mut v: Lanes) -> Lanes {
+        sigmoid_lanes(&mut v);
+        v
+    }
+
+    /// The heading `(cos, sin)` after a step `(dx, dy)`: `(dx, dy) / |(dx, dy)|` where the
+    /// step is longer than `min_step`, unchanged elsewhere.
+    #[inline(always)]
+    fn turn(dx: Lanes, dy: Lanes, min_step: f32, mut cos: Lanes, mut sin: Lanes) -> (Lanes, Lanes) {
+        for l in 0..LANES {
+            let len = (dx[l] * dx[l] + dy[l] * dy[l]).sqrt();
+            let turn = len > min_step;
+            cos[l] = select(turn, dx[l] / len, cos[l]);
+            sin[l] = select(turn, dy[l] / len, sin[l]);
+        }
+        (cos, sin)
+    }
+
+    /// Bit `l` set where `v[l] < threshold`.
+    #[inline(always)]
+    fn below(v: Lanes, threshold: f32) -> u32 {
+        let bits: [u32; LANES] = std::array::from_fn(|l| if v[l] < threshold { 1 << l } else { 0 });
+        bits.iter().fold(0, |a, b| a | b)
+    }
+
+    /// `out[r][l] = rows[l * row_len + r]` for the first `rows.len() / row_len` teams `l`,
+    /// zero in the other lanes: team-major weights into lane layout.
+    #[inline(always)]
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+        transpose_scalar(rows, row_len, out, 0);
+    }
+}
+
+/// [`LaneMath::transpose`] of rows `from..` one float at a time.
+#[inline(always)]
+fn transpose_scalar(rows: &[f32], row_len: usize, out: &mut [Lanes], from: usize) {
+    let teams = rows.len() / row_len.max(1);
+    // Row by row (contiguous stores, strided loads): a scatter per team was 17% of the kernel.
+    for (r, row) in out.iter_mut().enumerate().skip(from) {
+        for l in 0..LANES {
+            row[l] = if l < teams { rows[l * row_len + r] } else { 0.0 };
+        }
+    }
+}
+
+/// Correctly rounded operations in the scalar rollout's order, scalar data movement.
+pub struct Exact;
+
+impl LaneMath for Exact {}
+
+/// [`Exact`] arithmetic with AVX-512 data movement: the same bits.
+#[cfg(target_arch = "x86_64")]
+pub struct ExactAvx512;
+
+#[cfg(target_arch = "x86_64")]
+impl LaneMath for ExactAvx512 {
+    #[inline(always)]
+    fn below(v: Lanes, threshold: f32) -> u32 {
+        // SAFETY: only inlined into kernels compiled with AVX-512F (see the module doc).
+        unsafe { avx512::below(v, threshold) }
+    }
+
+    #[inline(always)]
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+        // SAFETY: as above.
+        unsafe { avx512::transpose(rows, row_len, out) }
+    }
+}
+
+/// `2^f` on `|f| <= 1/2`: `1 + f P(f)` with Cephes' `exp2f` coefficients (relative error
+/// about 2e-7), highest first.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::approx_constant, clippy::excessive_precision)] // minimax, not ln 2; as published
+const EXP2_POLY: [f32; 6] = [1.535_336_2e-4, 1.339_887_4e-3, 9.618_437_4e-3, 5.550_332_5e-2, 0.240_226_48, 0.693_147_2];
+/// Sigmoid arguments are clamped to `|x log2 e| <= 100`: beyond, `f32` sigmoids are 0 or 1
+/// to within 1e-30, and `2^t` stays far from overflow and subnormals.
+#[cfg(target_arch = "x86_64")]
+const EXP2_LIMIT: f32 = 100.0;
+
+/// The AVX-512 fast arithmetic: `rsqrt14` / `rcp14` plus one Newton step, `scalef` for `2^n`.
+#[cfg(target_arch = "x86_64")]
+pub struct Avx512Fast;
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::{EXP2_LIMIT, EXP2_POLY, Lanes};
+
+    #[inline(always)]
+    pub(super) unsafe fn load(v: Lanes) -> __m512 {
+        // SAFETY: `v` is 16 readable floats; the caller runs with AVX-512F.
+        unsafe { _mm512_loadu_ps(v.as_ptr()) }
+    }
+
+    #[inline(always)]
+    pub(super) unsafe fn store(x: __m512) -> Lanes {
+        let mut v = [0.0; 16];
+        // SAFETY: `v` is 16 writable floats; the caller runs with AVX-512F.
+        unsafe { _mm512_storeu_ps(v.as_mut_ptr(), x) };
+        v
+    }
+
+    #[inline(always)]
+    pub(super) unsafe fn below(v: Lanes, threshold: f32) -> u32 {
+        // SAFETY: register-only intrinsics; the caller runs with AVX-512F.
+        unsafe { _mm512_cmp_ps_mask::<_CMP_LT_OQ>(load(v), _mm512_set1_ps(threshold)) as u32 }
+    }
+
+    /// [`super::LaneMath::transpose`]: 16 x 16 blocks in registers (four shuffle stages),
+    /// the rest one float at a time.
+    #[inline(always)]
+    pub(super) unsafe fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+        if rows.len() != 16 * row_len {
+            return super::transpose_scalar(rows, row_len, out, 0);
+        }
+        let blocks = out.len().min(row_len) / 16;
+        for b in 0..blocks {
+            // SAFETY: lane l reads rows[l * row_len + 16 b .. + 16], inside `rows` since
+            // 16 b + 16 <= row_len; the caller runs with AVX-512F.
+            unsafe {
+                let r: [__m512; 16] = std::array::from_fn(|l| _mm512_loadu_ps(rows.as_ptr().add(l * row_len + 16 * b)));
+                // Stage 1, within 128-bit lanes: pairs of rows interleaved.
+                let t: [__m512; 16] = std::array::from_fn(|i| {
+                    let (a, c) = (r[i & !1], r[i | 1]);
+                    if i % 2 == 0 { _mm512_unpacklo_ps(a, c) } else { _mm512_unpackhi_ps(a, c) }
+                });
+                // Stage 2: u[4q + c] holds, in 128-bit lane k, column 4k + c of rows 4q..4q+4.
+                let u: [__m512; 16] = std::array::from_fn(|i| {
+                    let (q, c) = (i / 4, i % 4);
+                    let (a, d) = (t[4 * q + c / 2], t[4 * q + 2 + c / 2]);
+                    if c % 2 == 0 { _mm512_shuffle_ps::<0x44>(a, d) } else { _mm512_shuffle_ps::<0xEE>(a, d) }
+                });
+                // Stages 3 and 4: gather the four 128-bit lanes of each column.
+                for c in 0..4 {
+                    let v0 = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
+                    let v1 = _mm512_shuffle_f32x4::<0xDD>(u[c], u[4 + c]);
+                    let w0 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
+                    let w1 = _mm512_shuffle_f32x4::<0xDD>(u[8 + c], u[12 + c]);
+                    let base = 16 * b;
+                    out[base + c] = store(_mm512_shuffle_f32x4::<0x88>(v0, w0));
+                    out[base + 4 + c] = store(_mm512_shuffle_f32x4::<0x88>(v1, w1));
+                    out[base + 8 + c] = store(_mm512_shuffle_f32x4::<0xDD>(v0, w0));
+                    out[base + 12 + c] = store(_mm512_shuffle_f32x4::<0xDD>(v1, w1));
+                }
+            }
+        }
+        super::transpose_scalar(rows, row_len, out, 16 * blocks);
+    }
+
+    /// `1 / sqrt(x)` for `x > 0`: estimate (relative error 2^-14) and one Newton step.
+    #[inline(always)]
+    pub(super) unsafe fn rsqrt(x: __m512) -> __m512 {
+        // SAFETY: register-only intrinsics; the caller runs with AVX-512F.
+        unsafe {
+            let y = _mm512_rsqrt14_ps(x);
+            let half_xy = _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), x), y);
+            _mm512_mul_ps(y, _mm512_fnmadd_ps(half_xy, y, _mm512_set1_ps(1.5)))
+        }
+    }
+
+    /// `1 / (1 + 2^t)`.
+    #[inline(always)]
+    pub(super) unsafe fn logistic2(t: __m512) -> __m512 {
+        // SAFETY: register-only intrinsics; the caller runs with AVX-512F.
+        unsafe {
+            let t = _mm512_min_ps(_mm512_max_ps(t, _mm512_set1_ps(-EXP2_LIMIT)), _mm512_set1_ps(EXP2_LIMIT));
+            let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+            let f = _mm512_sub_ps(t, n);
+            let mut p = _mm512_set1_ps(EXP2_POLY[0]);
+            for &c in &EXP2_POLY[1..] {
+                p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
+            }
+            let e = _mm512_scalef_ps(_mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0)), n);
+            let d = _mm512_add_ps(e, _mm512_set1_ps(1.0));
+            let r = _mm512_rcp14_ps(d);
+            _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)))
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl LaneMath for Avx512Fast {
+    #[inline(always)]
+    fn over_distance(value: f32, d2: Lanes, d_min: f32) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: only inlined into kernels compiled with AVX-512F (see the module doc).
+        unsafe {
+            let d2 = _mm512_max_ps(avx512::load(d2), _mm512_set1_ps(d_min * d_min));
+            avx512::store(_mm512_mul_ps(_mm512_set1_ps(value), avx512::rsqrt(d2)))
+        }
+    }
+
+    #[inline(always)]
+    fn mul_add(acc: Lanes, w: Lanes, x: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe { avx512::store(_mm512_fmadd_ps(avx512::load(w), avx512::load(x), avx512::load(acc))) }
+    }
+
+    #[inline(always)]
+    fn add(a: Lanes, b: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe { avx512::store(_mm512_add_ps(avx512::load(a), avx512::load(b))) }
+    }
+
+    #[inline(always)]
+    fn sigmoid(v: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let t = _mm512_mul_ps(avx512::load(v), _mm512_set1_ps(-std::f32::consts::LOG2_E));
+            avx512::store(avx512::logistic2(t))
+        }
+    }
+
+    #[inline(always)]
+    fn turn(dx: Lanes, dy: Lanes, min_step: f32, cos: Lanes, sin: Lanes) -> (Lanes, Lanes) {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (x, y) = (avx512::load(dx), avx512::load(dy));
+            let d2 = _mm512_fmadd_ps(x, x, _mm512_mul_ps(y, y));
+            let turn = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(d2, _mm512_set1_ps(min_step * min_step));
+            let inv = avx512::rsqrt(_mm512_max_ps(d2, _mm512_set1_ps(f32::MIN_POSITIVE)));
+            (
+                avx512::store(_mm512_mask_mul_ps(avx512::load(cos), turn, x, inv)),
+                avx512::store(_mm512_mask_mul_ps(avx512::load(sin), turn, y, inv)),
+            )
+        }
+    }
+    #[inline(always)]
+    fn below(v: Lanes, threshold: f32) -> u32 {
+        ExactAvx512::below(v, threshold)
+    }
+
+    #[inline(always)]
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+        ExactAvx512::transpose(rows, row_len, out)
+    }
+}
+
+/// The AVX2 + FMA fast arithmetic: `rsqrtps` / `rcpps` (relative error 2^-12) plus one Newton
+/// step, on two 8-lane halves.
+#[cfg(target_arch = "x86_64")]
+pub struct Avx2Fast;
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{EXP2_LIMIT, EXP2_POLY, Lanes};
+
+    /// The two 8-lane halves.
+    #[inline(always)]
+    pub(super) unsafe fn load(v: Lanes) -> [__m256; 2] {
+        // SAFETY: 8 floats from 0 and from 8 are in `v`; the caller runs with AVX.
+        unsafe { [_mm256_loadu_ps(v.as_ptr()), _mm256_loadu_ps(v.as_ptr().add(8))] }
+    }
+
+    #[inline(always)]
+    pub(super) unsafe fn store(x: [__m256; 2]) -> Lanes {
+        let mut v = [0.0; 16];
+        // SAFETY: as in `load`.
+        unsafe {
+            _mm256_storeu_ps(v.as_mut_ptr(), x[0]);
+            _mm256_storeu_ps(v.as_mut_ptr().add(8), x[1]);
+        }
+        v
+    }
+
+    #[inline(always)]
+    pub(super) unsafe fn rsqrt(x: __m256) -> __m256 {
+        // SAFETY: register-only intrinsics; the caller runs with AVX2 and FMA.
+        unsafe {
+            let y = _mm256_rsqrt_ps(x);
+            let half_xy = _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), y);
+            _mm256_mul_ps(y, _mm256_fnmadd_ps(half_xy, y, _mm256_set1_ps(1.5)))
+        }
+    }
+
+    #[inline(always)]
+    pub(super) unsafe fn logistic2(t: __m256) -> __m256 {
+        // SAFETY: register-only intrinsics; the caller runs with AVX2 and FMA.
+        unsafe {
+            let t = _mm256_min_ps(_mm256_max_ps(t, _mm256_set1_ps(-EXP2_LIMIT)), _mm256_set1_ps(EXP2_LIMIT));
+            let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+            let f = _mm256_sub_ps(t, n);
+            let mut p = _mm256_set1_ps(EXP2_POLY[0]);
+            for &c in &EXP2_POLY[1..] {
+                p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(c));
+            }
+            let scale = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+                _mm256_cvtps_epi32(n),
+                _mm256_set1_epi32(127),
+            )));
+            let e = _mm256_mul_ps(_mm256_fmadd_ps(p, f, _mm256_set1_ps(1.0)), scale);
+            let d = _mm256_add_ps(e, _mm256_set1_ps(1.0));
+            let r = _mm256_rcp_ps(d);
+            _mm256_mul_ps(r, _mm256_fnmadd_ps(d, r, _mm256_set1_ps(2.0)))
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl LaneMath for Avx2Fast {
+    #[inline(always)]
+    fn over_distance(value: f32, d2: Lanes, d_min: f32) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: only inlined into kernels compiled with AVX2 and FMA (see the module doc).
+        unsafe {
+            // Loops over the two halves, not closures: closures are not inlined by force.
+            let mut v = avx2::load(d2);
+            for h in &mut v {
+                *h =
+                    _mm256_mul_ps(_mm256_set1_ps(value), avx2::rsqrt(_mm256_max_ps(*h, _mm256_set1_ps(d_min * d_min))));
+            }
+            avx2::store(v)
+        }
+    }
+
+    #[inline(always)]
+    fn mul_add(acc: Lanes, w: Lanes, x: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (acc, w, x) = (avx2::load(acc), avx2::load(w), avx2::load(x));
+            avx2::store([_mm256_fmadd_ps(w[0], x[0], acc[0]), _mm256_fmadd_ps(w[1], x[1], acc[1])])
+        }
+    }
+
+    #[inline(always)]
+    fn add(a: Lanes, b: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (a, b) = (avx2::load(a), avx2::load(b));
+            avx2::store([_mm256_add_ps(a[0], b[0]), _mm256_add_ps(a[1], b[1])])
+        }
+    }
+
+    #[inline(always)]
+    fn sigmoid(v: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let mut v = avx2::load(v);
+            for h in &mut v {
+                *h = avx2::logistic2(_mm256_mul_ps(*h, _mm256_set1_ps(-std::f32::consts::LOG2_E)));
+            }
+            avx2::store(v)
+        }
+    }
+
+    #[inline(always)]
+    fn turn(dx: Lanes, dy: Lanes, min_step: f32, cos: Lanes, sin: Lanes) -> (Lanes, Lanes) {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (x, y, c, s) = (avx2::load(dx), avx2::load(dy), avx2::load(cos), avx2::load(sin));
+            let (mut c_out, mut s_out) = (c, s);
+            for h in 0..2 {
+                let d2 = _mm256_fmadd_ps(x[h], x[h], _mm256_mul_ps(y[h], y[h]));
+                let turn = _mm256_cmp_ps::<_CMP_GT_OQ>(d2, _mm256_set1_ps(min_step * min_step));
+                let inv = avx2::rsqrt(_mm256_max_ps(d2, _mm256_set1_ps(f32::MIN_POSITIVE)));
+                c_out[h] = _mm256_blendv_ps(c[h], _mm256_mul_ps(x[h], inv), turn);
+                s_out[h] = _mm256_blendv_ps(s[h], _mm256_mul_ps(y[h], inv), turn);
+            }
+            (avx2::store(c_out), avx2::store(s_out))
+        }
+    }
+}
