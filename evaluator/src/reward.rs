@@ -139,6 +139,8 @@ pub struct RewardEngine {
     base_obs: Vec<f32>,
     /// Per POI: time aggregate of the real team.
     base_poi: Vec<f32>,
+    /// Per POI: a counted state where the real team's value is `base_poi` (with `Max`).
+    base_best: Vec<u32>,
     /// Per rover: the (POI, state) pairs it observes, ordered by POI, then state.
     sightings: Vec<Vec<Sighting>>,
     scratch_poi: Vec<f32>,
@@ -150,6 +152,8 @@ pub struct RewardEngine {
     cache_keys: Vec<u32>,
     cache_values: Vec<f32>,
     observed: Vec<Observed>,
+    /// `sum(req)`, the divisor of the mean distance.
+    total_required: f32,
 }
 
 impl RewardEngine {
@@ -238,6 +242,7 @@ impl RewardEngine {
             slots += need as usize + 1;
         }
         self.slots = slots;
+        self.total_required = params.total_required() as f32;
         self.n_states = n_states;
         let blocks = pois.len() * n_states;
         self.top_distance.resize(blocks * slots, 0.0);
@@ -282,9 +287,12 @@ impl RewardEngine {
             }
             self.base_obs[block] = self.observation(block, pois.value[p], params, Change::None);
         }
+        self.base_best.resize(pois.len(), 0);
         for p in 0..pois.len() {
             let values = &self.base_obs[p * n_states..(p + 1) * n_states];
             self.base_poi[p] = aggregate_time(params.time_aggregation, values.iter().copied());
+            // The first state attaining the maximum (used with `Max` only).
+            self.base_best[p] = values.iter().position(|&v| v == self.base_poi[p]).unwrap_or(0) as u32;
         }
         self.base_poi.iter().sum()
     }
@@ -293,16 +301,20 @@ impl RewardEngine {
     #[inline]
     fn observation(&self, block: usize, value: f32, params: &RewardParams, change: Change<'_>) -> f32 {
         let n_types = self.requirements.len();
+        if n_types == 1 {
+            return self.observation_one_type(block, value, params, change);
+        }
         let mut sum = 0.0f32;
-        for ty in 0..n_types {
-            let need = self.requirements[ty] as usize;
+        let counts = &self.count[block * n_types..(block + 1) * n_types];
+        let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
+        let rover_slots = &self.top_rover[block * self.slots..(block + 1) * self.slots];
+        for (ty, ((&need, &count), &start)) in self.requirements.iter().zip(counts).zip(&self.slot_start).enumerate() {
+            let (need, count) = (need as usize, count as usize);
             if need == 0 {
                 continue;
             }
-            let count = self.count[block * n_types + ty] as usize;
-            let start = block * self.slots + self.slot_start[ty];
             let stored = count.min(need + 1);
-            let distances = &self.top_distance[start..start + stored];
+            let distances = &slots[start..start + stored];
             match change {
                 Change::None => {
                     if count < need {
@@ -316,7 +328,7 @@ impl RewardEngine {
                     if count - 1 < need {
                         return 0.0;
                     }
-                    let rovers = &self.top_rover[start..start + stored];
+                    let rovers = &rover_slots[start..start + stored];
                     let mut taken = 0;
                     for (&d, &r) in distances.iter().zip(rovers) {
                         if taken == need {
@@ -357,7 +369,66 @@ impl RewardEngine {
             }
         }
         match params.distance_aggregation {
-            DistanceAggregation::Mean => value / (sum / params.total_required() as f32),
+            DistanceAggregation::Mean => value / (sum / self.total_required),
+            DistanceAggregation::Sum => value / sum,
+        }
+    }
+
+    /// [`RewardEngine::observation`] for one rover type (the homogeneous domain): the same
+    /// sums in the same order, without the per-type bookkeeping, which was most of its cost.
+    #[inline]
+    fn observation_one_type(&self, block: usize, value: f32, params: &RewardParams, change: Change<'_>) -> f32 {
+        let need = self.requirements[0] as usize;
+        let count = self.count[block] as usize;
+        let stored = count.min(need + 1);
+        let start = block * self.slots;
+        let distances = &self.top_distance[start..start + stored];
+        let mut sum = 0.0f32;
+        match change {
+            Change::None => {
+                if count < need {
+                    return 0.0;
+                }
+                for &d in &distances[..need] {
+                    sum += d;
+                }
+            }
+            Change::Remove { rover, .. } => {
+                if count <= need {
+                    return 0.0;
+                }
+                let rovers = &self.top_rover[start..start + stored];
+                // The first `need` stored observers other than `rover` (there are need + 1).
+                let mut taken = 0;
+                for (&d, &r) in distances.iter().zip(rovers) {
+                    if r != rover {
+                        sum += d;
+                        taken += 1;
+                        if taken == need {
+                            break;
+                        }
+                    }
+                }
+            }
+            Change::Add { copies, distance } => {
+                let extra = copies[0] as usize;
+                if count + extra < need {
+                    return 0.0;
+                }
+                let (mut a, mut left) = (0, extra);
+                for _ in 0..need {
+                    if a < stored && (left == 0 || distances[a] <= distance) {
+                        sum += distances[a];
+                        a += 1;
+                    } else {
+                        sum += distance;
+                        left -= 1;
+                    }
+                }
+            }
+        }
+        match params.distance_aggregation {
+            DistanceAggregation::Mean => value / (sum / self.total_required),
             DistanceAggregation::Sum => value / sum,
         }
     }
@@ -372,25 +443,36 @@ impl RewardEngine {
         let mut k = 0;
         while k < sightings.len() {
             let p = sightings[k].poi as usize;
-            let mut next = k;
-            let values = (0..n_states).map(|si| {
-                let block = p * n_states + si;
-                if next < sightings.len() && sightings[next].poi as usize == p && sightings[next].state as usize == si {
-                    let seen = sightings[next];
-                    next += 1;
-                    let change = match change {
-                        Change::Add { copies, .. } => Change::Add { copies, distance: seen.distance },
-                        other => other,
-                    };
-                    self.observation(block, pois.value[p], params, change)
-                } else {
-                    self.base_obs[block]
-                }
-            });
-            scratch[p] = aggregate_time(params.time_aggregation, values);
-            while k < sightings.len() && sightings[k].poi as usize == p {
-                k += 1;
-            }
+            let run_len = sightings[k..].iter().take_while(|seen| seen.poi as usize == p).count();
+            let run = &sightings[k..k + run_len];
+            k += run_len;
+            let changed = |seen: &Sighting| {
+                let change = match change {
+                    Change::Add { copies, .. } => Change::Add { copies, distance: seen.distance },
+                    other => other,
+                };
+                self.observation(p * n_states + seen.state as usize, pois.value[p], params, change)
+            };
+            let best = self.base_best[p] as usize;
+            scratch[p] = if params.time_aggregation == TimeAggregation::Max
+                && run.iter().all(|seen| seen.state as usize != best)
+            {
+                // The real team's best state is untouched, so the maximum over untouched
+                // states is the real maximum; `max` is exact, so order does not matter.
+                run.iter().map(changed).fold(self.base_poi[p], f32::max)
+            } else {
+                let base = &self.base_obs[p * n_states..(p + 1) * n_states];
+                let mut next = 0;
+                let values = base.iter().enumerate().map(|(si, &b)| {
+                    if next < run.len() && run[next].state as usize == si {
+                        next += 1;
+                        changed(&run[next - 1])
+                    } else {
+                        b
+                    }
+                });
+                aggregate_time(params.time_aggregation, values)
+            };
         }
         let total = scratch.iter().sum();
         self.scratch_poi = scratch;
