@@ -304,7 +304,7 @@ fn observe<M: LaneMath>(s: &mut LaneRollout, world: &World, params: &RewardParam
 
 /// Adds `value` to the quadrant accumulator of `(u, v)`, lane by lane, without branches.
 #[inline(always)]
-fn add_quadrant(acc: &mut [Lanes], u: &Lanes, v: &Lanes, value: &Lanes) {
+fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
     for l in 0..LANES {
         let (u, v, val) = (u[l], v[l], value[l]);
         // Bitwise `&`, not `&&`: no short-circuit branches inside the lane loop.
@@ -324,70 +324,71 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
     let n = s.n_rovers;
     // Every rover pair once: the distance is the same both ways (the differences are exact
     // negations), so the scalar rollout's per-direction value is reproduced bit for bit.
+    // Iterators rather than indices: bounds checks were a fifth of the kernel's instructions.
     for j in 0..n {
-        for k in j + 1..n {
-            let mut d2 = ZERO;
-            for l in 0..LANES {
-                let (rx, ry) = (s.x[k][l] - s.x[j][l], s.y[k][l] - s.y[j][l]);
-                d2[l] = rx * rx + ry * ry;
-            }
+        let (xj, yj) = (s.x[j], s.y[j]);
+        for (k, (xk, yk)) in s.x.iter().zip(&s.y).enumerate().skip(j + 1) {
+            let d2: Lanes = std::array::from_fn(|l| {
+                let (rx, ry) = (xk[l] - xj[l], yk[l] - yj[l]);
+                rx * rx + ry * ry
+            });
             let inv = M::over_distance(1.0, d2, d_min);
             s.pair_inv[j * n + k] = inv;
             s.pair_inv[k * n + j] = inv;
         }
     }
-    for j in 0..n {
+    let pois = world.poi_x.iter().zip(&world.poi_y).zip(&world.poi_value);
+    for (j, inputs) in s.inputs.chunks_exact_mut(N_INPUTS).enumerate().take(n) {
         let (xj, yj, cj, sj) = (s.x[j], s.y[j], s.cos[j], s.sin[j]);
-        let mut acc = [ZERO; N_INPUTS];
-        let (u, v, val, d2) = (&mut ZERO.clone(), &mut ZERO.clone(), &mut ZERO.clone(), &mut ZERO.clone());
-        for p in 0..world.n_pois() {
-            let (px, py, pv) = (world.poi_x[p], world.poi_y[p], world.poi_value[p]);
+        let (mut poi_acc, mut rover_acc) = ([ZERO; 4], [ZERO; 4]);
+        let (mut u, mut v, mut d2) = (ZERO, ZERO, ZERO);
+        for ((&px, &py), &pv) in pois.clone() {
             for l in 0..LANES {
                 let (rx, ry) = (px - xj[l], py - yj[l]);
                 d2[l] = rx * rx + ry * ry;
                 u[l] = rx * cj[l] + ry * sj[l];
                 v[l] = ry * cj[l] - rx * sj[l];
             }
-            *val = M::over_distance(pv, *d2, d_min);
-            add_quadrant(&mut acc[..4], u, v, val);
+            add_quadrant(&mut poi_acc, &u, &v, &M::over_distance(pv, d2, d_min));
         }
-        for k in 0..n {
+        let pair_row = &s.pair_inv[j * n..(j + 1) * n];
+        for (k, ((xk, yk), inv)) in s.x.iter().zip(&s.y).zip(pair_row).enumerate() {
             if k == j {
                 continue;
             }
             for l in 0..LANES {
-                let (rx, ry) = (s.x[k][l] - xj[l], s.y[k][l] - yj[l]);
+                let (rx, ry) = (xk[l] - xj[l], yk[l] - yj[l]);
                 u[l] = rx * cj[l] + ry * sj[l];
                 v[l] = ry * cj[l] - rx * sj[l];
             }
-            add_quadrant(&mut acc[4..], u, v, &s.pair_inv[j * n + k]);
+            add_quadrant(&mut rover_acc, &u, &v, inv);
         }
-        s.inputs[j * N_INPUTS..(j + 1) * N_INPUTS].copy_from_slice(&acc);
+        inputs[..4].copy_from_slice(&poi_acc);
+        inputs[4..].copy_from_slice(&rover_acc);
     }
 }
 
 #[inline(always)]
 fn forward<M: LaneMath>(s: &mut LaneRollout, hidden: usize, nw: usize) {
     let n = s.n_rovers;
-    for j in 0..n {
-        let w = &s.weights[j * nw..(j + 1) * nw];
+    let rovers = s.weights.chunks_exact(nw).zip(s.inputs.chunks_exact(N_INPUTS)).zip(s.outputs.chunks_exact_mut(N_OUTPUTS));
+    for ((w, inputs), outputs) in rovers.take(n) {
         let (w1, rest) = w.split_at(hidden * N_INPUTS);
         let (b1, rest) = rest.split_at(hidden);
         let (w2, b2) = rest.split_at(N_OUTPUTS * hidden);
-        let inputs = &s.inputs[j * N_INPUTS..(j + 1) * N_INPUTS];
-        for (k, h) in s.hidden.iter_mut().enumerate() {
+        for ((h, w1k), &b1k) in s.hidden.iter_mut().zip(w1.chunks_exact(N_INPUTS)).zip(b1) {
             let mut acc = ZERO;
-            for i in 0..N_INPUTS {
-                acc = M::mul_add(acc, w1[k * N_INPUTS + i], inputs[i]);
+            for (&w, &x) in w1k.iter().zip(inputs) {
+                acc = M::mul_add(acc, w, x);
             }
-            *h = M::sigmoid(M::add(acc, b1[k]));
+            *h = M::sigmoid(M::add(acc, b1k));
         }
-        for m in 0..N_OUTPUTS {
+        for ((out, w2m), &b2m) in outputs.iter_mut().zip(w2.chunks_exact(hidden)).zip(b2) {
             let mut acc = ZERO;
-            for k in 0..hidden {
-                acc = M::mul_add(acc, w2[m * hidden + k], s.hidden[k]);
+            for (&w, &h) in w2m.iter().zip(&s.hidden) {
+                acc = M::mul_add(acc, w, h);
             }
-            s.outputs[j * N_OUTPUTS + m] = M::sigmoid(M::add(acc, b2[m]));
+            *out = M::sigmoid(M::add(acc, b2m));
         }
     }
 }
