@@ -109,6 +109,15 @@ impl Evaluator {
         if out_len != teams * n {
             return Err(BatchError::OutputSize { len: out_len, agents: teams * n });
         }
+        // In blocks the compiler vectorises (a short-circuiting search does not, and cost
+        // about 8% of a G evaluation's instructions); the slow search only names the culprit.
+        let all_finite = batch
+            .weights
+            .chunks(256)
+            .all(|block| block.iter().fold(true, |ok, w| ok & (w.to_bits() & 0x7f80_0000 != 0x7f80_0000)));
+        if all_finite {
+            return Ok(teams);
+        }
         if let Some(k) = batch.weights.iter().position(|w| !w.is_finite()) {
             let nw = self.domain.n_weights();
             return Err(BatchError::NonFinite { team: k / per_team, rover: (k % per_team) / nw, weight: k % nw });

@@ -371,7 +371,8 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
 #[inline(always)]
 fn forward<M: LaneMath>(s: &mut LaneRollout, hidden: usize, nw: usize) {
     let n = s.n_rovers;
-    let rovers = s.weights.chunks_exact(nw).zip(s.inputs.chunks_exact(N_INPUTS)).zip(s.outputs.chunks_exact_mut(N_OUTPUTS));
+    let rovers =
+        s.weights.chunks_exact(nw).zip(s.inputs.chunks_exact(N_INPUTS)).zip(s.outputs.chunks_exact_mut(N_OUTPUTS));
     for ((w, inputs), outputs) in rovers.take(n) {
         let (w1, rest) = w.split_at(hidden * N_INPUTS);
         let (b1, rest) = rest.split_at(hidden);
