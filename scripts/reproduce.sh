@@ -13,7 +13,7 @@ fi
 start=$(date +%s)
 for p in "${presets[@]}"; do
   rm -rf "results/$p"
-  ./target/release/stepstone run "$p" --out "results/$p"
+  ./target/release/stepstone run "$p" --out "results/$p" --kernel portable
   rm -f "results/$p/curves.csv"
 done
 echo "reproduction of ${presets[*]}: $(( $(date +%s) - start )) s wall"

@@ -294,7 +294,7 @@ pub fn readme(
     let _ = writeln!(s, "| versions | {} |", provenance.versions);
     let _ = writeln!(
         s,
-        "| evaluation | {}, kernel `{}`, {} trial threads |",
+        "| evaluation | {}, kernel {}, {} trial threads |",
         provenance.backend, provenance.kernel, provenance.workers
     );
     let _ = writeln!(s, "| wall time | {:.1} s |", outcome.wall.as_secs_f64());

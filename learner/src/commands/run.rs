@@ -51,7 +51,16 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         log.progress(done, planned, unit)
     })?;
     log.finish();
-    let provenance = Provenance::collect(backend.name(), plan.kernel.name().to_string(), trial_threads);
+    let kernel = format!(
+        "{} ({})",
+        plan.kernel.name(),
+        if plan.kernel.exact() {
+            "exact: the same bits on every machine"
+        } else {
+            "fast: deterministic on this CPU model"
+        }
+    );
+    let provenance = Provenance::collect(backend.name(), kernel, trial_threads);
     write_results(&dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
     log.line(&format!(
         "{}: {} of {} trials in {:.1} s -> {}",
