@@ -154,11 +154,27 @@ pub struct RewardEngine {
     observed: Vec<Observed>,
     /// `sum(req)`, the divisor of the mean distance.
     total_required: f32,
+    /// Scratch of the one-type path: per variant, per POI; per sighting, per variant.
+    variant_poi: Vec<f32>,
+    variant_block: Vec<f32>,
+    /// Never take the one-type path (tests check that both paths give the same bits).
+    general_only: bool,
 }
+
+/// The one-type path handles requirements up to this plus one (D++ then needs at most this
+/// many copies); larger ones take the general path.
+const MAX_SWEPT_COPIES: usize = 8;
 
 impl RewardEngine {
     pub fn new() -> RewardEngine {
         RewardEngine::default()
+    }
+
+    /// An engine that always takes the general (any number of types) path: the same bits,
+    /// slower. For tests of the one-type path.
+    #[doc(hidden)]
+    pub fn general_only() -> RewardEngine {
+        RewardEngine { general_only: true, ..RewardEngine::default() }
     }
 
     /// Scores one recorded team: `out[j]` receives rover `j`'s rewards under `kind` (and the
@@ -205,6 +221,21 @@ impl RewardEngine {
             if kind == RewardKind::G || self.sightings[i].is_empty() {
                 // A rover that never observes a POI changes no counterfactual: D = 0 and
                 // every D++^n = 0, so Algorithm 3/4 returns D with c_i = 0.
+                continue;
+            }
+            if !self.general_only
+                && self.requirements.len() == 1
+                && (self.requirements[0] as usize) <= MAX_SWEPT_COPIES + 1
+            {
+                let (d, dpp) = self.one_type(i, g, pois, params, kind);
+                agent.d = d;
+                agent.g_computed = 2;
+                if let Some((dpp, c, computed)) = dpp {
+                    agent.dpp = dpp;
+                    agent.c = c;
+                    agent.g_calls = kind.logical_g_calls(c);
+                    agent.g_computed += computed;
+                }
                 continue;
             }
             let ty = rover_types[i] as usize;
@@ -477,6 +508,166 @@ impl RewardEngine {
         let total = scratch.iter().sum();
         self.scratch_poi = scratch;
         total
+    }
+
+    /// D and, for [`RewardKind::Dpp`], Algorithm 3 for rover `i` of a one-type team whose
+    /// requirement is at most `MAX_SWEPT_COPIES + 1`: every counterfactual rover `i` can need
+    /// (itself removed; 1 ..= `req - 1` copies added, more copies score the same) in one pass
+    /// over its sightings. The same sums in the same order as [`RewardEngine::counterfactual`]
+    /// with [`RewardEngine::observation_one_type`], so the same bits; `G computed` counts the
+    /// distinct counterfactuals Algorithm 3 asks for, as the general path does.
+    fn one_type(
+        &mut self,
+        i: usize,
+        g: f32,
+        pois: PoiView<'_>,
+        params: &RewardParams,
+        kind: RewardKind,
+    ) -> (f32, Option<(f32, u32, u32)>) {
+        let n_states = self.n_states;
+        let n_pois = pois.len();
+        let need = self.requirements[0] as usize;
+        let cap = need.saturating_sub(1);
+        // Variant 0 removes rover i; variant n adds n copies at its position.
+        let variants = if kind == RewardKind::Dpp { 1 + cap } else { 1 };
+        let mut poi_values = std::mem::take(&mut self.variant_poi);
+        poi_values.clear();
+        for _ in 0..variants {
+            poi_values.extend_from_slice(&self.base_poi);
+        }
+        let mut block_values = std::mem::take(&mut self.variant_block);
+        let sightings = &self.sightings[i];
+        let mut k = 0;
+        while k < sightings.len() {
+            let p = sightings[k].poi as usize;
+            let run_len = sightings[k..].iter().take_while(|seen| seen.poi as usize == p).count();
+            let run = &sightings[k..k + run_len];
+            k += run_len;
+            block_values.clear();
+            for seen in run {
+                let block = p * n_states + seen.state as usize;
+                self.block_variants(block, pois.value[p], params, i as u32, seen.distance, variants, &mut block_values);
+            }
+            let best = self.base_best[p] as usize;
+            let shortcut =
+                params.time_aggregation == TimeAggregation::Max && run.iter().all(|seen| seen.state as usize != best);
+            for v in 0..variants {
+                let value_at = |r: usize| block_values[r * variants + v];
+                poi_values[v * n_pois + p] = if shortcut {
+                    (0..run.len()).map(value_at).fold(self.base_poi[p], f32::max)
+                } else {
+                    let base = &self.base_obs[p * n_states..(p + 1) * n_states];
+                    let mut next = 0;
+                    let values = base.iter().enumerate().map(|(si, &b)| {
+                        if next < run.len() && run[next].state as usize == si {
+                            next += 1;
+                            value_at(next - 1)
+                        } else {
+                            b
+                        }
+                    });
+                    aggregate_time(params.time_aggregation, values)
+                };
+            }
+        }
+        self.variant_block = block_values;
+        let total = |v: usize| -> f32 { poi_values[v * n_pois..(v + 1) * n_pois].iter().sum() };
+        let d = g - total(0);
+        let dpp = (kind == RewardKind::Dpp).then(|| {
+            let n_rovers = self.composition[0];
+            if n_rovers == 1 {
+                return (d, 0, 0);
+            }
+            // G with n copies added, n >= 1: saturated at `cap` copies (0 copies is G).
+            // With no copy that can matter (req = 1), the general path's counterfactual with 0
+            // copies re-adds the real values in the real order: G itself, bit for bit.
+            let with_copies = |n: u32| if cap == 0 { g } else { total(n.min(cap as u32) as usize) };
+            let full = n_rovers - 1;
+            let full_value = (with_copies(full) - g) / full as f32;
+            if full_value <= d {
+                return (d, 0, 1);
+            }
+            let mut c = 0u32;
+            let result = loop {
+                c += 1;
+                let value = (with_copies(c) - g) / c as f32;
+                if value > d {
+                    break value;
+                }
+                if c == full {
+                    break d;
+                }
+            };
+            // Distinct saturated copy counts asked for: min(full, cap), then min(n, cap) for
+            // n = 1..=c (nondecreasing, so min(c, cap) distinct values when cap >= 1).
+            let swept = c.min(cap as u32);
+            let computed = if cap == 0 { 1 } else { swept + u32::from(full.min(cap as u32) > swept) };
+            (result, c, computed)
+        });
+        self.variant_poi = poi_values;
+        (d, dpp)
+    }
+
+    /// The values of one block for rover `rover` (at clamped distance `distance`) removed
+    /// (`out[0]`) and with 1 ..= `variants - 1` copies added, appended to `out`: exactly what
+    /// [`RewardEngine::observation_one_type`] gives for each change.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn block_variants(
+        &self,
+        block: usize,
+        value: f32,
+        params: &RewardParams,
+        rover: u32,
+        distance: f32,
+        variants: usize,
+        out: &mut Vec<f32>,
+    ) {
+        let need = self.requirements[0] as usize;
+        let count = self.count[block] as usize;
+        let stored = count.min(need + 1);
+        let start = block * self.slots;
+        let distances = &self.top_distance[start..start + stored];
+        let finish = |sum: f32| match params.distance_aggregation {
+            DistanceAggregation::Mean => value / (sum / self.total_required),
+            DistanceAggregation::Sum => value / sum,
+        };
+        // Removed.
+        out.push(if count <= need {
+            0.0
+        } else {
+            let rovers = &self.top_rover[start..start + stored];
+            let (mut sum, mut taken) = (0.0f32, 0);
+            for (&d, &r) in distances.iter().zip(rovers) {
+                if r != rover {
+                    sum += d;
+                    taken += 1;
+                    if taken == need {
+                        break;
+                    }
+                }
+            }
+            finish(sum)
+        });
+        // Copies added: the `need` smallest of the stored observers merged with `extra`
+        // copies at `distance`, originals first among equals.
+        for extra in 1..variants {
+            out.push(if count + extra < need {
+                0.0
+            } else {
+                let (mut a, mut left, mut sum) = (0, extra, 0.0f32);
+                for _ in 0..need {
+                    if a < stored && (left == 0 || distances[a] <= distance) {
+                        sum += distances[a];
+                        a += 1;
+                    } else {
+                        sum += distance;
+                        left -= 1;
+                    }
+                }
+                finish(sum)
+            });
+        }
     }
 
     /// Algorithm 3 (one type) or 4 (several) for rover `i`: `(reward, c_i, G computed)`.

@@ -15,7 +15,7 @@ fn case() -> impl Strategy<Value = Case> {
             let coord = move || (0.0f32..12.0).prop_map(move |v| if snap { (v * 2.0).round() / 2.0 } else { v });
             (
                 prop::collection::vec(0..n_types as u8, n),
-                prop::collection::vec(0u32..=3, n_types),
+                prop::collection::vec(0u32..=5, n_types),
                 prop::collection::vec((coord(), coord(), 1u32..=10), n_pois),
                 prop::collection::vec(prop::collection::vec((coord(), coord()), n), n_states),
                 (
@@ -70,6 +70,22 @@ fn assert_matches_reference(case: &Case) -> Result<(), TestCaseError> {
         }
         prop_assert!(close(f.dpp, r.dpp, g_ref), "rover {i}: Dpp {} vs {}", f.dpp, r.dpp);
         prop_assert_eq!(f.g_calls, f.c + 3);
+    }
+    // The one-type path and the general path give the same bits, G computations included.
+    for kind in [RewardKind::D, RewardKind::Dpp] {
+        let ((g1, one), (g2, general)) = (case.fast(kind), case.general(kind));
+        prop_assert_eq!(g1.to_bits(), g2.to_bits());
+        for (i, (a, b)) in one.iter().zip(&general).enumerate() {
+            prop_assert_eq!(
+                (a.d.to_bits(), a.dpp.to_bits(), a.c, a.g_calls, a.g_computed),
+                (b.d.to_bits(), b.dpp.to_bits(), b.c, b.g_calls, b.g_computed),
+                "rover {}, {:?}: one-type {:?}, general {:?}",
+                i,
+                kind,
+                a,
+                b
+            );
+        }
     }
     // Asking for less gives the same numbers for what was asked.
     let (_, only_d) = case.fast(RewardKind::D);

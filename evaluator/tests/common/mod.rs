@@ -16,12 +16,20 @@ pub struct Case {
 
 impl Case {
     pub fn fast(&self, kind: RewardKind) -> (f32, Vec<AgentOutcome>) {
+        self.fast_with(RewardEngine::new(), kind)
+    }
+
+    /// [`Case::fast`] with the engine's general path only.
+    pub fn general(&self, kind: RewardKind) -> (f32, Vec<AgentOutcome>) {
+        self.fast_with(RewardEngine::general_only(), kind)
+    }
+
+    fn fast_with(&self, mut engine: RewardEngine, kind: RewardKind) -> (f32, Vec<AgentOutcome>) {
         let x: Vec<f32> = self.pois.iter().map(|p| p.0).collect();
         let y: Vec<f32> = self.pois.iter().map(|p| p.1).collect();
         let value: Vec<f32> = self.pois.iter().map(|p| p.2).collect();
         let traj = Trajectory::from_states(&self.states);
         let mut out = vec![AgentOutcome::default(); self.types.len()];
-        let mut engine = RewardEngine::new();
         let g = engine.score(PoiView { x: &x, y: &y, value: &value }, &traj, &self.types, &self.params, kind, &mut out);
         (g, out)
     }
