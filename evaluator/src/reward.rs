@@ -548,15 +548,31 @@ impl RewardEngine {
                 let block = p * n_states + seen.state as usize;
                 self.block_variants(block, pois.value[p], params, i as u32, seen.distance, variants, &mut block_values);
             }
-            let best = self.base_best[p] as usize;
-            let shortcut =
-                params.time_aggregation == TimeAggregation::Max && run.iter().all(|seen| seen.state as usize != best);
+            let base = &self.base_obs[p * n_states..(p + 1) * n_states];
+            // With `Max`, the maximum over the states rover i leaves alone, once for every
+            // variant (`max` is exact, so the order of the fold does not change a bit).
+            let untouched = (params.time_aggregation == TimeAggregation::Max).then(|| {
+                let best = self.base_best[p] as usize;
+                if run.iter().all(|seen| seen.state as usize != best) {
+                    self.base_poi[p]
+                } else {
+                    let mut next = 0;
+                    let mut m = 0.0f32;
+                    for (si, &b) in base.iter().enumerate() {
+                        if next < run.len() && run[next].state as usize == si {
+                            next += 1;
+                        } else {
+                            m = m.max(b);
+                        }
+                    }
+                    m
+                }
+            });
             for v in 0..variants {
                 let value_at = |r: usize| block_values[r * variants + v];
-                poi_values[v * n_pois + p] = if shortcut {
-                    (0..run.len()).map(value_at).fold(self.base_poi[p], f32::max)
+                poi_values[v * n_pois + p] = if let Some(untouched) = untouched {
+                    (0..run.len()).map(value_at).fold(untouched, f32::max)
                 } else {
-                    let base = &self.base_obs[p * n_states..(p + 1) * n_states];
                     let mut next = 0;
                     let values = base.iter().enumerate().map(|(si, &b)| {
                         if next < run.len() && run[next].state as usize == si {
