@@ -18,7 +18,7 @@ use stepstone_shared::{Domain, RewardParams, WorldBounds};
 
 pub use crate::lanemath::LANES;
 #[cfg(target_arch = "x86_64")]
-use crate::lanemath::{Avx2Fast, Avx512Fast, ExactAvx512};
+use crate::lanemath::{Avx2Fast, Avx512Fast, ExactAvx2, ExactAvx512};
 use crate::lanemath::{Exact, LaneMath, Lanes};
 use crate::math::select;
 use crate::reward::{Observed, counted_states, radius_threshold};
@@ -202,7 +202,7 @@ macro_rules! entry {
 entry!(run_fast_avx512, Avx512Fast, "avx512f,avx512vl,avx512dq,avx2,fma");
 entry!(run_fast_avx2, Avx2Fast, "avx2,fma");
 entry!(run_exact_avx512, ExactAvx512, "avx512f,avx512vl,avx512dq,avx2");
-entry!(run_exact_avx2, Exact, "avx2");
+entry!(run_exact_avx2, ExactAvx2, "avx2");
 
 /// The body every variant compiles; `inline(always)` so it takes the caller's target features.
 #[inline(always)]

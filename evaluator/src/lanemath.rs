@@ -92,6 +92,19 @@ pub struct Exact;
 
 impl LaneMath for Exact {}
 
+/// [`Exact`] arithmetic with AVX2 data movement: the same bits.
+#[cfg(target_arch = "x86_64")]
+pub struct ExactAvx2;
+
+#[cfg(target_arch = "x86_64")]
+impl LaneMath for ExactAvx2 {
+    #[inline(always)]
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+        // SAFETY: only inlined into kernels compiled with AVX2 (see the module doc).
+        unsafe { avx2::transpose(rows, row_len, out) }
+    }
+}
+
 /// [`Exact`] arithmetic with AVX-512 data movement: the same bits.
 #[cfg(target_arch = "x86_64")]
 pub struct ExactAvx512;
@@ -296,6 +309,44 @@ mod avx2 {
 
     use super::{EXP2_LIMIT, EXP2_POLY, Lanes};
 
+    /// [`super::LaneMath::transpose`]: 8 x 8 blocks in registers (unpack, shuffle, lane
+    /// permute), two per 16 teams, the rest one float at a time.
+    #[inline(always)]
+    pub(super) unsafe fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+        if rows.len() != 16 * row_len {
+            return super::transpose_scalar(rows, row_len, out, 0);
+        }
+        let blocks = out.len().min(row_len) / 8;
+        for b in 0..blocks {
+            for half in 0..2 {
+                // SAFETY: team 8 half + i reads rows[(8 half + i) row_len + 8 b .. + 8], inside
+                // `rows` since 8 b + 8 <= row_len; out[8 b + j] has 16 floats, of which this
+                // writes 8 from 8 half. The caller runs with AVX.
+                unsafe {
+                    let r: [__m256; 8] =
+                        std::array::from_fn(|i| _mm256_loadu_ps(rows.as_ptr().add((8 * half + i) * row_len + 8 * b)));
+                    let t: [__m256; 8] = std::array::from_fn(|i| {
+                        let (a, c) = (r[i & !1], r[i | 1]);
+                        if i % 2 == 0 { _mm256_unpacklo_ps(a, c) } else { _mm256_unpackhi_ps(a, c) }
+                    });
+                    // u[4q + c] holds, in 128-bit lane k, column 4k + c of rows 4q..4q+4.
+                    let u: [__m256; 8] = std::array::from_fn(|i| {
+                        let (q, c) = (i / 4, i % 4);
+                        let (a, d) = (t[4 * q + c / 2], t[4 * q + 2 + c / 2]);
+                        if c % 2 == 0 { _mm256_shuffle_ps::<0x44>(a, d) } else { _mm256_shuffle_ps::<0xEE>(a, d) }
+                    });
+                    for c in 0..4 {
+                        let low = _mm256_permute2f128_ps::<0x20>(u[c], u[4 + c]);
+                        let high = _mm256_permute2f128_ps::<0x31>(u[c], u[4 + c]);
+                        _mm256_storeu_ps(out[8 * b + c].as_mut_ptr().add(8 * half), low);
+                        _mm256_storeu_ps(out[8 * b + 4 + c].as_mut_ptr().add(8 * half), high);
+                    }
+                }
+            }
+        }
+        super::transpose_scalar(rows, row_len, out, 8 * blocks);
+    }
+
     /// The two 8-lane halves.
     #[inline(always)]
     pub(super) unsafe fn load(v: Lanes) -> [__m256; 2] {
@@ -412,6 +463,40 @@ impl LaneMath for Avx2Fast {
                 s_out[h] = _mm256_blendv_ps(s[h], _mm256_mul_ps(y[h], inv), turn);
             }
             (avx2::store(c_out), avx2::store(s_out))
+        }
+    }
+
+    #[inline(always)]
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+        ExactAvx2::transpose(rows, row_len, out)
+    }
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::*;
+
+    fn check_transpose(transpose: impl Fn(&[f32], usize, &mut [Lanes])) {
+        for row_len in [1usize, 7, 8, 15, 16, 17, 40, 101, 1212] {
+            for teams in [16usize, 5, 1] {
+                let rows: Vec<f32> = (0..teams * row_len).map(|k| k as f32 + 0.5).collect();
+                let (mut want, mut got) = (vec![[-1.0; LANES]; row_len], vec![[-1.0; LANES]; row_len]);
+                transpose_scalar(&rows, row_len, &mut want, 0);
+                transpose(&rows, row_len, &mut got);
+                assert_eq!(want, got, "row_len {row_len}, teams {teams}");
+            }
+        }
+    }
+
+    #[test]
+    fn wide_transposes_equal_the_scalar_one() {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 checked just above.
+            check_transpose(|r, n, o| unsafe { avx2::transpose(r, n, o) });
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F checked just above.
+            check_transpose(|r, n, o| unsafe { avx512::transpose(r, n, o) });
         }
     }
 }
