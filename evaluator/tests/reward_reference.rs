@@ -62,13 +62,16 @@ fn assert_matches_reference(case: &Case) -> Result<(), TestCaseError> {
     prop_assert!(close(g, g_ref, g_ref), "G {g} vs {g_ref}");
     for (i, (f, r)) in fast.iter().zip(&reference).enumerate() {
         prop_assert!(close(f.d, r.d, g_ref), "rover {i}: D {} vs {}", f.d, r.d);
-        // `c_i` is exact, except at a tie: where the exact D++ equals D, the strict `D++ > D`
-        // of Algorithm 3 is decided by rounding (seen: the f64 reference 2e-16 above D).
-        let tie = close(r.dpp as f32, r.d, g_ref) && close(f.dpp, f.d as f64, g_ref);
-        if !tie {
-            prop_assert_eq!(f.c, r.c, "rover {}: c (fast {:?}, reference {:?})", i, f, r);
+        // `c_i` and D++ are exact, except where a `D++^n` Algorithm 3/4 compares with D
+        // equals it: there the strict `D++^n > D` is decided by rounding (seen: the f64
+        // reference 2e-16 above D at the sweep's end, and `D++^(N-1)` = D exactly, 7/3/7 =
+        // 1/3, where f32 stops with c = 0 and f64 goes on to c = 2).
+        if f.c != r.c {
+            let tol = 1e-5 * g_ref.abs().max(1.0);
+            prop_assert!(case.decided_by_a_tie(i, r.d, tol), "rover {}: c (fast {:?}, reference {:?})", i, f, r);
+        } else {
+            prop_assert!(close(f.dpp, r.dpp, g_ref), "rover {i}: Dpp {} vs {}", f.dpp, r.dpp);
         }
-        prop_assert!(close(f.dpp, r.dpp, g_ref), "rover {i}: Dpp {} vs {}", f.dpp, r.dpp);
         prop_assert_eq!(f.g_calls, f.c + 3);
     }
     // The one-type path and the general path give the same bits, G computations included.

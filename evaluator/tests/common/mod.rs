@@ -34,6 +34,39 @@ impl Case {
         (g, out)
     }
 
+    /// Whether Algorithm 3/4's decision for rover `i` is a tie in the reference: one of the
+    /// `D++^nvec` it compares with `D` (the full team's, then the sweep's) is within `tol` of
+    /// `D`. There the strict `>` is decided by rounding, and `f32` and `f64` may differ.
+    pub fn decided_by_a_tie(&self, i: usize, d: f64, tol: f64) -> bool {
+        let pois: Vec<Poi> =
+            self.pois.iter().map(|p| Poi { x: p.0 as f64, y: p.1 as f64, value: p.2 as f64 }).collect();
+        let states: reference::States =
+            self.states.iter().map(|s| s.iter().map(|p| [p[0] as f64, p[1] as f64]).collect()).collect();
+        let types: Vec<usize> = self.types.iter().map(|&t| t as usize).collect();
+        let n_types = self.params.requirements.len();
+        let near = |nvec: &[u32]| (reference::dpp_n(&pois, &states, &types, &self.params, i, nvec) - d).abs() <= tol;
+        let mut full = vec![0u32; n_types];
+        for (j, &tau) in types.iter().enumerate() {
+            if j != i {
+                full[tau] += 1;
+            }
+        }
+        if types.len() < 2 {
+            return false;
+        }
+        if near(&full) {
+            return true;
+        }
+        let mut nvec = vec![0u32; n_types];
+        for c in 1..types.len() {
+            nvec[(c - 1) % n_types] += 1;
+            if near(&nvec) {
+                return true;
+            }
+        }
+        false
+    }
+
     pub fn reference(&self) -> Vec<reference::Rewards> {
         let pois: Vec<Poi> =
             self.pois.iter().map(|p| Poi { x: p.0 as f64, y: p.1 as f64, value: p.2 as f64 }).collect();
