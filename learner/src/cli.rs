@@ -221,8 +221,9 @@ pub struct EvaluationArgs {
     /// Do not pin evaluator processes to cores.
     #[arg(long)]
     pub no_pin: bool,
-    /// The rollout kernel: scalar, baseline, avx2, avx512 [default: the fastest this CPU runs].
-    /// All give bit-identical results.
+    /// The rollout kernel [default: the fastest this CPU runs]: scalar, baseline, portable
+    /// (exact: the same bits on every machine), avx2, avx512 (fast: deterministic on one CPU
+    /// model, statistically equal rollouts).
     #[arg(long)]
     pub kernel: Option<String>,
 }
