@@ -92,6 +92,9 @@ pub enum SweepAction {
         count: usize,
         #[arg(long)]
         out: Option<PathBuf>,
+        /// The rollout kernel [default: portable, exact on every machine].
+        #[arg(long)]
+        kernel: Option<String>,
     },
 }
 

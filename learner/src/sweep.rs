@@ -260,6 +260,7 @@ pub const MAX_ARRAY_SIZE: usize = 1001;
 
 /// The job-array script: task `t` of a submission with `STEPSTONE_OFFSET=o` runs trials
 /// `(o + t) * chunk ..` (at most `chunk` of them).
+#[allow(clippy::too_many_arguments)]
 pub fn slurm_script(
     sweep_file: &Path,
     out: &Path,
@@ -268,6 +269,7 @@ pub fn slurm_script(
     tasks: usize,
     chunk: usize,
     max_running: usize,
+    kernel: stepstone_evaluator::Kernel,
 ) -> String {
     let last = tasks.min(MAX_ARRAY_SIZE - 1).saturating_sub(1);
     format!(
@@ -281,12 +283,13 @@ pub fn slurm_script(
          #SBATCH --output={logs}/%A_%a.out\n\
          set -euo pipefail\n\
          task=$(( ${{STEPSTONE_OFFSET:-0}} + SLURM_ARRAY_TASK_ID ))\n\
-         exec {exe} sweep run-trial {file} --out {out} --index $(( task * {chunk} )) --count {chunk}\n",
+         exec {exe} sweep run-trial {file} --out {out} --index $(( task * {chunk} )) --count {chunk} --kernel {kernel}\n",
         script = out.join("slurm").join("sweep.sbatch").display(),
         logs = out.join("slurm").join("logs").display(),
         exe = exe.display(),
         file = sweep_file.display(),
         out = out.display(),
+        kernel = kernel.name(),
     )
 }
 

@@ -112,7 +112,10 @@ fn run_trial_by_index_writes_what_a_local_sweep_writes_and_slurm_scripts_are_sou
     let total = trial_files(&a).len();
     assert!(script.contains(&format!("#SBATCH --array=0-{}%3", total.div_ceil(4) - 1)), "{script}");
     assert!(
-        script.contains("sweep run-trial") && script.contains("--count 4") && script.contains("task * 4"),
+        script.contains("sweep run-trial")
+            && script.contains("--count 4")
+            && script.contains("task * 4")
+            && script.contains("--kernel portable"),
         "{script}"
     );
     assert!(printed.contains("sbatch"), "{printed}");

@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use rayon::prelude::*;
+use stepstone_evaluator::Kernel;
 
 use super::run::{Log, install_interrupt_handler, write_results};
 use crate::cli::{SweepAction, SweepArgs, SweepRunArgs};
@@ -18,7 +19,9 @@ pub fn run(args: &SweepArgs) -> Result<(), Failure> {
     match &args.action {
         Some(SweepAction::Status { file, out }) => status(file, out.as_deref()),
         Some(SweepAction::Aggregate { file, out, no_plots }) => aggregate(file, out.as_deref(), !no_plots),
-        Some(SweepAction::RunTrial { file, index, count, out }) => run_trials(file, out.as_deref(), *index, *count),
+        Some(SweepAction::RunTrial { file, index, count, out, kernel }) => {
+            run_trials(file, out.as_deref(), *index, *count, kernel.as_deref())
+        }
         None => {
             let Some(file) = &args.run.file else {
                 return Err(Failure::input("sweep: give a sweep file (or status / aggregate / run-trial)"));
@@ -35,8 +38,18 @@ fn load(file: &Path, out: Option<&Path>) -> Result<(Sweep, PathBuf), Failure> {
     Ok((sweep, out))
 }
 
+/// Sweeps default to the exact `portable` kernel: their trials may run on any machine (a
+/// cluster's nodes, a resume elsewhere) and must not depend on where they ran.
+fn sweep_kernel(name: Option<&str>) -> Result<Kernel, Failure> {
+    match name {
+        None => Ok(Kernel::Portable),
+        name => super::kernel_arg(name),
+    }
+}
+
 fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
-    let plan = super::EvaluationPlan::from_args(&args.evaluation)?;
+    let mut plan = super::EvaluationPlan::from_args(&args.evaluation)?;
+    plan.kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
     let (sweep, out) = load(file, args.out.as_deref())?;
     let missing = sweep.missing(&out);
     let log = Log::new(missing.len(), &sweep.file.name);
@@ -86,10 +99,17 @@ fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     Ok(())
 }
 
-fn run_trials(file: &Path, out: Option<&Path>, index: usize, count: usize) -> Result<(), Failure> {
+fn run_trials(
+    file: &Path,
+    out: Option<&Path>,
+    index: usize,
+    count: usize,
+    kernel: Option<&str>,
+) -> Result<(), Failure> {
+    let kernel = sweep_kernel(kernel)?;
     let (sweep, out) = load(file, out)?;
     let stop = AtomicBool::new(false);
-    let backend = InProcess::new();
+    let backend = InProcess { parallel_teams: false, kernel };
     for i in index..(index + count).min(sweep.trials.len()) {
         if !Sweep::trial_path(&out, i).exists() {
             sweep.run_trial(&out, i, &backend, &stop).map_err(|e| Failure::runtime(format!("trial {i}: {e:#}")))?;
@@ -143,7 +163,8 @@ fn slurm(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     let dir = out_abs.join("slurm");
     std::fs::create_dir_all(dir.join("logs")).map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
     let script = dir.join("sweep.sbatch");
-    let text = slurm_script(&file_abs, &out_abs, &exe, &sweep.file.name, tasks, args.chunk, args.max_running);
+    let kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
+    let text = slurm_script(&file_abs, &out_abs, &exe, &sweep.file.name, tasks, args.chunk, args.max_running, kernel);
     results::write_atomic(&script, text.as_bytes()).map_err(|e| Failure::runtime(e.to_string()))?;
     results::write_atomic(&dir.join("chunk"), args.chunk.to_string().as_bytes())
         .map_err(|e| Failure::runtime(e.to_string()))?;
