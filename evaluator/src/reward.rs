@@ -347,62 +347,28 @@ impl RewardEngine {
             let stored = count.min(need + 1);
             let distances = &slots[start..start + stored];
             match change {
-                Change::None => {
-                    if count < need {
-                        return 0.0;
-                    }
-                    for &d in &distances[..need] {
-                        sum += d;
-                    }
-                }
                 Change::Remove { rover, ty: removed_ty } if removed_ty == ty => {
-                    if count - 1 < need {
+                    if count <= need {
                         return 0.0;
                     }
-                    let rovers = &rover_slots[start..start + stored];
-                    let mut taken = 0;
-                    for (&d, &r) in distances.iter().zip(rovers) {
-                        if taken == need {
-                            break;
-                        }
-                        if r != rover {
-                            sum += d;
-                            taken += 1;
-                        }
-                    }
+                    sum = add_nearest_without(sum, distances, &rover_slots[start..start + stored], rover, need);
                 }
-                Change::Remove { .. } => {
+                Change::None | Change::Remove { .. } => {
                     if count < need {
                         return 0.0;
                     }
-                    for &d in &distances[..need] {
-                        sum += d;
-                    }
+                    sum = add_nearest(sum, distances, need);
                 }
                 Change::Add { copies, distance } => {
                     let extra = copies[ty] as usize;
                     if count + extra < need {
                         return 0.0;
                     }
-                    // The `need` smallest of the stored observers merged with `extra` copies
-                    // at `distance`; originals first among equals, as a stable sort would.
-                    let (mut a, mut left) = (0, extra);
-                    for _ in 0..need {
-                        if a < stored && (left == 0 || distances[a] <= distance) {
-                            sum += distances[a];
-                            a += 1;
-                        } else {
-                            sum += distance;
-                            left -= 1;
-                        }
-                    }
+                    sum = add_nearest_with_copies(sum, distances, need, extra, distance);
                 }
             }
         }
-        match params.distance_aggregation {
-            DistanceAggregation::Mean => value / (sum / self.total_required),
-            DistanceAggregation::Sum => value / sum,
-        }
+        block_value(params, self.total_required, value, sum)
     }
 
     /// [`RewardEngine::observation`] for one rover type (the homogeneous domain): the same
@@ -414,54 +380,28 @@ impl RewardEngine {
         let stored = count.min(need + 1);
         let start = block * self.slots;
         let distances = &self.top_distance[start..start + stored];
-        let mut sum = 0.0f32;
-        match change {
+        let sum = match change {
             Change::None => {
                 if count < need {
                     return 0.0;
                 }
-                for &d in &distances[..need] {
-                    sum += d;
-                }
+                add_nearest(0.0, distances, need)
             }
             Change::Remove { rover, .. } => {
                 if count <= need {
                     return 0.0;
                 }
-                let rovers = &self.top_rover[start..start + stored];
-                // The first `need` stored observers other than `rover` (there are need + 1).
-                let mut taken = 0;
-                for (&d, &r) in distances.iter().zip(rovers) {
-                    if r != rover {
-                        sum += d;
-                        taken += 1;
-                        if taken == need {
-                            break;
-                        }
-                    }
-                }
+                add_nearest_without(0.0, distances, &self.top_rover[start..start + stored], rover, need)
             }
             Change::Add { copies, distance } => {
                 let extra = copies[0] as usize;
                 if count + extra < need {
                     return 0.0;
                 }
-                let (mut a, mut left) = (0, extra);
-                for _ in 0..need {
-                    if a < stored && (left == 0 || distances[a] <= distance) {
-                        sum += distances[a];
-                        a += 1;
-                    } else {
-                        sum += distance;
-                        left -= 1;
-                    }
-                }
+                add_nearest_with_copies(0.0, distances, need, extra, distance)
             }
-        }
-        match params.distance_aggregation {
-            DistanceAggregation::Mean => value / (sum / self.total_required),
-            DistanceAggregation::Sum => value / sum,
-        }
+        };
+        block_value(params, self.total_required, value, sum)
     }
 
     /// `G(z')` for the team changed by `change` applied wherever rover `i` observes.
@@ -644,44 +584,17 @@ impl RewardEngine {
         let stored = count.min(need + 1);
         let start = block * self.slots;
         let distances = &self.top_distance[start..start + stored];
-        let finish = |sum: f32| match params.distance_aggregation {
-            DistanceAggregation::Mean => value / (sum / self.total_required),
-            DistanceAggregation::Sum => value / sum,
-        };
-        // Removed.
+        let finish = |sum: f32| block_value(params, self.total_required, value, sum);
         out.push(if count <= need {
             0.0
         } else {
-            let rovers = &self.top_rover[start..start + stored];
-            let (mut sum, mut taken) = (0.0f32, 0);
-            for (&d, &r) in distances.iter().zip(rovers) {
-                if r != rover {
-                    sum += d;
-                    taken += 1;
-                    if taken == need {
-                        break;
-                    }
-                }
-            }
-            finish(sum)
+            finish(add_nearest_without(0.0, distances, &self.top_rover[start..start + stored], rover, need))
         });
-        // Copies added: the `need` smallest of the stored observers merged with `extra`
-        // copies at `distance`, originals first among equals.
         for extra in 1..variants {
             out.push(if count + extra < need {
                 0.0
             } else {
-                let (mut a, mut left, mut sum) = (0, extra, 0.0f32);
-                for _ in 0..need {
-                    if a < stored && (left == 0 || distances[a] <= distance) {
-                        sum += distances[a];
-                        a += 1;
-                    } else {
-                        sum += distance;
-                        left -= 1;
-                    }
-                }
-                finish(sum)
+                finish(add_nearest_with_copies(0.0, distances, need, extra, distance))
             });
         }
     }
@@ -755,6 +668,58 @@ impl RewardEngine {
         };
         self.capped = capped;
         value
+    }
+}
+
+/// `sum` plus the first `need` of the ascending `distances`, in order.
+#[inline]
+fn add_nearest(mut sum: f32, distances: &[f32], need: usize) -> f32 {
+    for &d in &distances[..need] {
+        sum += d;
+    }
+    sum
+}
+
+/// `sum` plus the first `need` of the ascending `distances` whose rover is not `rover`, in
+/// order (the caller checked that `need` others are stored).
+#[inline]
+fn add_nearest_without(mut sum: f32, distances: &[f32], rovers: &[u32], rover: u32, need: usize) -> f32 {
+    let mut taken = 0;
+    for (&d, &r) in distances.iter().zip(rovers) {
+        if taken == need {
+            break;
+        }
+        if r != rover {
+            sum += d;
+            taken += 1;
+        }
+    }
+    sum
+}
+
+/// `sum` plus the `need` smallest of the stored ascending `distances` merged with `extra`
+/// copies at `distance`, in order; originals first among equals, as a stable sort would.
+#[inline]
+fn add_nearest_with_copies(mut sum: f32, distances: &[f32], need: usize, extra: usize, distance: f32) -> f32 {
+    let (mut a, mut left) = (0, extra);
+    for _ in 0..need {
+        if a < distances.len() && (left == 0 || distances[a] <= distance) {
+            sum += distances[a];
+            a += 1;
+        } else {
+            sum += distance;
+            left -= 1;
+        }
+    }
+    sum
+}
+
+/// A block's observation value from its distance term: `V / mean` or `V / sum`.
+#[inline]
+fn block_value(params: &RewardParams, total_required: f32, value: f32, sum: f32) -> f32 {
+    match params.distance_aggregation {
+        DistanceAggregation::Mean => value / (sum / total_required),
+        DistanceAggregation::Sum => value / sum,
     }
 }
 
