@@ -38,11 +38,17 @@ fn sweep_file(dir: &Path, generations: u32) -> PathBuf {
     path
 }
 
-fn trial_files(out: &Path) -> Vec<PathBuf> {
+/// Everything in `out/trials`, sorted.
+fn all_files(out: &Path) -> Vec<PathBuf> {
     let mut files: Vec<PathBuf> =
         std::fs::read_dir(out.join("trials")).map(|d| d.flatten().map(|e| e.path()).collect()).unwrap_or_default();
     files.sort();
     files
+}
+
+/// The finished trials: `*.json` (a kill between write and rename leaves a `*.json.tmp`).
+fn trial_files(out: &Path) -> Vec<PathBuf> {
+    all_files(out).into_iter().filter(|f| f.extension().is_some_and(|e| e == "json")).collect()
 }
 
 #[test]
@@ -71,15 +77,19 @@ fn a_sweep_killed_at_any_moment_resumes_without_losing_or_duplicating_a_trial() 
     }
     let partial = trial_files(&noisy).len();
     assert!(partial < total, "the sweep finished before it was killed");
-    // No half-written file: every one parses.
+    // No half-written trial: every `.json` parses. A kill between writing a trial and renaming
+    // it into place may leave its `.json.tmp`, which no command reads and the rerun replaces.
+    for f in all_files(&noisy) {
+        assert!(f.to_string_lossy().ends_with(".json") || f.to_string_lossy().ends_with(".json.tmp"), "stray {f:?}");
+    }
     for f in trial_files(&noisy) {
-        assert!(f.extension().is_some_and(|e| e == "json"), "stray file {}", f.display());
         serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&f).unwrap()).unwrap();
     }
     let status = ok(&["sweep", "status", file, "--out", noisy.to_str().unwrap()]);
     assert!(status.contains(&format!("{partial} of {total} trials done")), "{status}");
     ok(&["sweep", file, "--out", noisy.to_str().unwrap(), "--in-process"]);
     assert_eq!(trial_files(&noisy).len(), total);
+    assert_eq!(all_files(&noisy).len(), total, "a .tmp left after the rerun");
     for (a, b) in trial_files(&clean).iter().zip(trial_files(&noisy)) {
         assert_eq!(std::fs::read_to_string(a).unwrap(), std::fs::read_to_string(&b).unwrap(), "{}", a.display());
     }
