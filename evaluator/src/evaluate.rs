@@ -19,6 +19,32 @@ pub struct Batch<'a> {
     pub kind: RewardKind,
 }
 
+/// A batch [`Evaluator::check`] accepted.
+#[derive(Clone, Copy, Debug)]
+pub struct Checked<'a> {
+    batch: Batch<'a>,
+    teams: usize,
+    out_len: usize,
+}
+
+impl Checked<'_> {
+    /// Teams in the batch.
+    pub fn teams(&self) -> usize {
+        self.teams
+    }
+}
+
+/// The index of the first NaN or infinity in `values`. Scans in blocks the compiler
+/// vectorises (a short-circuiting search does not, and cost about 8% of a G evaluation's
+/// instructions); only a block that has one is searched again to name it.
+pub fn first_non_finite(values: &[f32]) -> Option<usize> {
+    const BLOCK: usize = 256;
+    values.chunks(BLOCK).enumerate().find_map(|(b, block)| {
+        let all_finite = block.iter().fold(true, |ok, w| ok & (w.to_bits() & 0x7f80_0000 != 0x7f80_0000));
+        if all_finite { None } else { block.iter().position(|w| !w.is_finite()).map(|k| b * BLOCK + k) }
+    })
+}
+
 /// Why a batch cannot be evaluated. Checked before any work starts.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum BatchError {
@@ -95,8 +121,9 @@ impl Evaluator {
         self.domain.n_rovers() * self.domain.n_weights()
     }
 
-    /// Checks a batch once; [`Evaluator::evaluate`] then cannot fail.
-    pub fn check(&self, batch: &Batch<'_>, out_len: usize) -> Result<usize, BatchError> {
+    /// Checks a batch once: [`Evaluator::evaluate_checked`] then evaluates it without
+    /// checking again ([`Evaluator::evaluate`] does both).
+    pub fn check<'a>(&self, batch: &Batch<'a>, out_len: usize) -> Result<Checked<'a>, BatchError> {
         let n = self.domain.n_rovers();
         let per_team = self.team_len();
         if !batch.weights.len().is_multiple_of(per_team) {
@@ -109,27 +136,25 @@ impl Evaluator {
         if out_len != teams * n {
             return Err(BatchError::OutputSize { len: out_len, agents: teams * n });
         }
-        // In blocks the compiler vectorises (a short-circuiting search does not, and cost
-        // about 8% of a G evaluation's instructions); the slow search only names the culprit.
-        let all_finite = batch
-            .weights
-            .chunks(256)
-            .all(|block| block.iter().fold(true, |ok, w| ok & (w.to_bits() & 0x7f80_0000 != 0x7f80_0000)));
-        if all_finite {
-            return Ok(teams);
-        }
-        if let Some(k) = batch.weights.iter().position(|w| !w.is_finite()) {
+        if let Some(k) = first_non_finite(batch.weights) {
             let nw = self.domain.n_weights();
             return Err(BatchError::NonFinite { team: k / per_team, rover: (k % per_team) / nw, weight: k % nw });
         }
-        Ok(teams)
+        Ok(Checked { batch: *batch, teams, out_len })
     }
 
     /// Evaluates every team of `batch` into `out` (`teams x n_rovers`).
     pub fn evaluate(&mut self, batch: &Batch<'_>, out: &mut [AgentOutcome]) -> Result<(), BatchError> {
-        self.check(batch, out.len())?;
-        self.run(batch, out, None);
+        let checked = self.check(batch, out.len())?;
+        self.run(&checked.batch, out, None);
         Ok(())
+    }
+
+    /// [`Evaluator::evaluate`] of a batch [`Evaluator::check`] accepted (on this evaluator or
+    /// a clone of it), into the `out` it was checked for.
+    pub fn evaluate_checked(&mut self, checked: &Checked<'_>, out: &mut [AgentOutcome]) {
+        assert_eq!(out.len(), checked.out_len, "evaluate_checked: not the `out` the batch was checked for");
+        self.run(&checked.batch, out, None);
     }
 
     /// Like [`Evaluator::evaluate`], and records every team's trajectory into `trajectories`
@@ -140,8 +165,8 @@ impl Evaluator {
         out: &mut [AgentOutcome],
         trajectories: &mut Vec<Trajectory>,
     ) -> Result<(), BatchError> {
-        let teams = self.check(batch, out.len())?;
-        trajectories.resize_with(teams, Trajectory::default);
+        let checked = self.check(batch, out.len())?;
+        trajectories.resize_with(checked.teams, Trajectory::default);
         self.run(batch, out, Some(trajectories));
         Ok(())
     }

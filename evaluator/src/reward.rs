@@ -410,44 +410,43 @@ impl RewardEngine {
         let mut scratch = std::mem::take(&mut self.scratch_poi);
         scratch.clear();
         scratch.extend_from_slice(&self.base_poi);
-        let sightings = &self.sightings[i];
-        let mut k = 0;
-        while k < sightings.len() {
-            let p = sightings[k].poi as usize;
-            let run_len = sightings[k..].iter().take_while(|seen| seen.poi as usize == p).count();
-            let run = &sightings[k..k + run_len];
-            k += run_len;
-            let changed = |seen: &Sighting| {
+        for run in self.sightings[i].chunk_by(|a, b| a.poi == b.poi) {
+            let p = run[0].poi as usize;
+            let base = &self.base_obs[p * n_states..(p + 1) * n_states];
+            let untouched = self.untouched_max(p, base, run, params);
+            scratch[p] = aggregate_replaced(params.time_aggregation, base, untouched, run, |r| {
                 let change = match change {
-                    Change::Add { copies, .. } => Change::Add { copies, distance: seen.distance },
+                    Change::Add { copies, .. } => Change::Add { copies, distance: run[r].distance },
                     other => other,
                 };
-                self.observation(p * n_states + seen.state as usize, pois.value[p], params, change)
-            };
-            let best = self.base_best[p] as usize;
-            scratch[p] = if params.time_aggregation == TimeAggregation::Max
-                && run.iter().all(|seen| seen.state as usize != best)
-            {
-                // The real team's best state is untouched, so the maximum over untouched
-                // states is the real maximum; `max` is exact, so order does not matter.
-                run.iter().map(changed).fold(self.base_poi[p], f32::max)
-            } else {
-                let base = &self.base_obs[p * n_states..(p + 1) * n_states];
-                let mut next = 0;
-                let values = base.iter().enumerate().map(|(si, &b)| {
-                    if next < run.len() && run[next].state as usize == si {
-                        next += 1;
-                        changed(&run[next - 1])
-                    } else {
-                        b
-                    }
-                });
-                aggregate_time(params.time_aggregation, values)
-            };
+                self.observation(p * n_states + run[r].state as usize, pois.value[p], params, change)
+            });
         }
         let total = scratch.iter().sum();
         self.scratch_poi = scratch;
         total
+    }
+
+    /// With `Max`, the maximum of POI `p`'s real values (`base`, per counted state) over the
+    /// states `run` (sightings of `p`, by state) leaves alone; `None` for other aggregations.
+    /// When the real team's best state is untouched, that is the real maximum.
+    fn untouched_max(&self, p: usize, base: &[f32], run: &[Sighting], params: &RewardParams) -> Option<f32> {
+        (params.time_aggregation == TimeAggregation::Max).then(|| {
+            let best = self.base_best[p] as usize;
+            if run.iter().all(|seen| seen.state as usize != best) {
+                return self.base_poi[p];
+            }
+            let mut next = 0;
+            let mut m = 0.0f32;
+            for (si, &b) in base.iter().enumerate() {
+                if next < run.len() && run[next].state as usize == si {
+                    next += 1;
+                } else {
+                    m = m.max(b);
+                }
+            }
+            m
+        })
     }
 
     /// D and, for [`RewardKind::Dpp`], Algorithm 3 for rover `i` of a one-type team whose
@@ -476,54 +475,20 @@ impl RewardEngine {
             poi_values.extend_from_slice(&self.base_poi);
         }
         let mut block_values = std::mem::take(&mut self.variant_block);
-        let sightings = &self.sightings[i];
-        let mut k = 0;
-        while k < sightings.len() {
-            let p = sightings[k].poi as usize;
-            let run_len = sightings[k..].iter().take_while(|seen| seen.poi as usize == p).count();
-            let run = &sightings[k..k + run_len];
-            k += run_len;
+        for run in self.sightings[i].chunk_by(|a, b| a.poi == b.poi) {
+            let p = run[0].poi as usize;
             block_values.clear();
             for seen in run {
                 let block = p * n_states + seen.state as usize;
                 self.block_variants(block, pois.value[p], params, i as u32, seen.distance, variants, &mut block_values);
             }
             let base = &self.base_obs[p * n_states..(p + 1) * n_states];
-            // With `Max`, the maximum over the states rover i leaves alone, once for every
-            // variant (`max` is exact, so the order of the fold does not change a bit).
-            let untouched = (params.time_aggregation == TimeAggregation::Max).then(|| {
-                let best = self.base_best[p] as usize;
-                if run.iter().all(|seen| seen.state as usize != best) {
-                    self.base_poi[p]
-                } else {
-                    let mut next = 0;
-                    let mut m = 0.0f32;
-                    for (si, &b) in base.iter().enumerate() {
-                        if next < run.len() && run[next].state as usize == si {
-                            next += 1;
-                        } else {
-                            m = m.max(b);
-                        }
-                    }
-                    m
-                }
-            });
+            // Once for every variant.
+            let untouched = self.untouched_max(p, base, run, params);
             for v in 0..variants {
-                let value_at = |r: usize| block_values[r * variants + v];
-                poi_values[v * n_pois + p] = if let Some(untouched) = untouched {
-                    (0..run.len()).map(value_at).fold(untouched, f32::max)
-                } else {
-                    let mut next = 0;
-                    let values = base.iter().enumerate().map(|(si, &b)| {
-                        if next < run.len() && run[next].state as usize == si {
-                            next += 1;
-                            value_at(next - 1)
-                        } else {
-                            b
-                        }
-                    });
-                    aggregate_time(params.time_aggregation, values)
-                };
+                poi_values[v * n_pois + p] = aggregate_replaced(params.time_aggregation, base, untouched, run, |r| {
+                    block_values[r * variants + v]
+                });
             }
         }
         self.variant_block = block_values;
@@ -744,6 +709,33 @@ fn insert_sorted(distances: &mut [f32], rovers: &mut [u32], len: usize, distance
     }
     distances[pos] = distance;
     rovers[pos] = rover;
+}
+
+/// One POI's time aggregate with the states of `run` (by state) taking `value_at(r)` for
+/// `run[r]` and the others their real values `base`; each `value_at(r)` is asked once. With
+/// `Max` and `untouched` (the maximum over the other states), a fold of the run's values onto
+/// it: `max` is exact, so the order does not change a bit.
+#[inline]
+fn aggregate_replaced(
+    aggregation: TimeAggregation,
+    base: &[f32],
+    untouched: Option<f32>,
+    run: &[Sighting],
+    mut value_at: impl FnMut(usize) -> f32,
+) -> f32 {
+    if let Some(untouched) = untouched {
+        return (0..run.len()).map(value_at).fold(untouched, f32::max);
+    }
+    let mut next = 0;
+    let values = base.iter().enumerate().map(|(si, &b)| {
+        if next < run.len() && run[next].state as usize == si {
+            next += 1;
+            value_at(next - 1)
+        } else {
+            b
+        }
+    });
+    aggregate_time(aggregation, values)
 }
 
 /// Aggregates one POI's per-state values over time.

@@ -14,7 +14,7 @@ use stepstone_shared::wire::{
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
-use crate::evaluate::{Batch, Evaluator};
+use crate::evaluate::{Batch, BatchError, Evaluator};
 use crate::kernel::Kernel;
 
 /// How the process runs.
@@ -94,6 +94,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
     let mut last_check = Instant::now();
     let mut last_hello = Instant::now();
     let mut worked = false;
+    let mut failed: Vec<bool> = Vec::new();
     'serve: loop {
         if node.wait(Duration::ZERO).is_err() {
             break;
@@ -130,7 +131,22 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                 drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
                 verdict = check(&h, sample.payload(), &evaluators);
             }
-            match verdict {
+            // The weights' check is the evaluator's own (run once, here, before the result
+            // sample is loaned): the header and layout were checked above.
+            let checked = verdict.and_then(|kind| {
+                let evaluator = &evaluators[&h.world_id];
+                let payload = sample.payload();
+                let weights_len = payload.len() - h.agents_per_team as usize;
+                failed.clear();
+                failed.extend(payload[weights_len..].iter().map(|&f| f != 0.0));
+                let batch = Batch { weights: &payload[..weights_len], failed: &failed, kind };
+                let agents = h.team_count as usize * h.agents_per_team as usize;
+                evaluator.check(&batch, agents).map_err(|e| match e {
+                    BatchError::NonFinite { .. } => WireError::NonFinite,
+                    _ => WireError::BadSize,
+                })
+            });
+            match checked {
                 Err(error) => {
                     log(&format!("batch {}: rejected: {error}", h.batch_id));
                     let header = ResultHeader {
@@ -141,24 +157,17 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                     };
                     send(header, 0, &mut |_| {})?;
                 }
-                Ok(kind) => {
+                Ok(checked) => {
                     let evaluator = evaluators.get_mut(&h.world_id).expect("checked");
-                    let payload = sample.payload();
-                    let weights_len = payload.len() - h.agents_per_team as usize;
-                    let failed: Vec<bool> = payload[weights_len..].iter().map(|&f| f != 0.0).collect();
                     let header = ResultHeader {
                         batch_id: h.batch_id,
                         kind: ResultKind::Outcomes as u32,
                         team_count: h.team_count,
                         ..hello
                     };
-                    let batch = Batch { weights: &payload[..weights_len], failed: &failed, kind };
                     worked = true;
                     let agents = h.team_count as usize * h.agents_per_team as usize;
-                    send(header, agents, &mut |out| {
-                        // Checked above; evaluation cannot fail now.
-                        let _ = evaluator.evaluate(&batch, out);
-                    })?;
+                    send(header, agents, &mut |out| evaluator.evaluate_checked(&checked, out))?;
                 }
             }
         }
@@ -234,7 +243,9 @@ fn check(h: &BatchHeader, payload: &[f32], evaluators: &HashMap<u64, Evaluator>)
     if payload.len() as u64 != expected {
         return Err(WireError::BadSize);
     }
-    if payload.iter().any(|w| !w.is_finite()) {
+    // The failure flags here; the weights in the evaluator's own check.
+    let flags = &payload[payload.len() - h.agents_per_team as usize..];
+    if flags.iter().any(|f| !f.is_finite()) {
         return Err(WireError::NonFinite);
     }
     Ok(kind)

@@ -62,7 +62,7 @@ pub trait Session: Send {
 pub struct InProcess {
     /// Split each batch over the rayon pool (useful when fewer trials than threads run).
     pub parallel_teams: bool,
-    /// The rollout kernel (all give the same bits).
+    /// The rollout kernel (the exact ones give the same bits everywhere, see `Kernel::exact`).
     pub kernel: Kernel,
 }
 
@@ -108,9 +108,9 @@ impl Session for InProcessSession {
         out: &mut [AgentOutcome],
     ) -> anyhow::Result<()> {
         let batch = Batch { weights, failed, kind };
-        let teams = self.evaluator.check(&batch, out.len())?;
-        if !self.parallel || teams <= stepstone_evaluator::kernel::LANES {
-            self.evaluator.evaluate(&batch, out)?;
+        let checked = self.evaluator.check(&batch, out.len())?;
+        if !self.parallel || checked.teams() <= stepstone_evaluator::kernel::LANES {
+            self.evaluator.evaluate_checked(&checked, out);
             return Ok(());
         }
         // Whole lane groups per task, so the split never changes what a kernel computes.

@@ -668,7 +668,7 @@ impl Session for PoolSession {
         if !weights.len().is_multiple_of(team_len) {
             bail!("batch shape does not match the domain");
         }
-        if let Some(k) = weights.iter().position(|w| !w.is_finite()) {
+        if let Some(k) = stepstone_evaluator::first_non_finite(weights) {
             bail!("weights: number {k} is not finite");
         }
         let teams = weights.len() / team_len;
