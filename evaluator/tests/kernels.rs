@@ -125,6 +125,24 @@ fn fast_kernels() -> Vec<Kernel> {
     Kernel::ALL.into_iter().filter(|k| !k.exact() && k.available()).collect()
 }
 
+/// Every lane's trajectory from the scalar rollout and from `kernel`, for `LANES` teams of
+/// weights `w`, no rover failed.
+fn scalar_and_lanes(kernel: Kernel, d: &Domain, world: &World, w: &[f32]) -> Vec<(Trajectory, Trajectory)> {
+    let team = d.n_rovers() * d.n_weights();
+    let failed = vec![false; d.n_rovers()];
+    let mut lanes = LaneRollout::new();
+    lanes.run(kernel, d, world, w, LANES, &failed);
+    let mut scalar = Rollout::new();
+    (0..LANES)
+        .map(|l| {
+            let (mut expected, mut got) = (Trajectory::default(), Trajectory::default());
+            scalar.run(d, world, &w[l * team..(l + 1) * team], &failed, &mut expected);
+            lanes.trajectory(l, &mut got);
+            (expected, got)
+        })
+        .collect()
+}
+
 /// Largest absolute difference between two trajectories' positions.
 fn max_difference(a: &Trajectory, b: &Trajectory) -> f32 {
     a.x.iter().chain(&a.y).zip(b.x.iter().chain(&b.y)).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max)
@@ -153,17 +171,11 @@ requirements = [1, 1, 3]",
             let d = Domain::from_toml(text).unwrap();
             let team = d.n_rovers() * d.n_weights();
             for seed in 0..40u64 {
-                let world = World::generate(&d, seed);
                 let w = weights(LANES * team, 100 + seed, 2.0);
-                let failed = vec![false; d.n_rovers()];
-                let mut lanes = LaneRollout::new();
-                lanes.run(kernel, &d, &world, &w, LANES, &failed);
-                let mut scalar = Rollout::new();
-                for l in 0..LANES {
-                    let (mut expected, mut got) = (Trajectory::default(), Trajectory::default());
-                    scalar.run(&d, &world, &w[l * team..(l + 1) * team], &failed, &mut expected);
-                    lanes.trajectory(l, &mut got);
-                    let diff = max_difference(&expected, &got);
+                for (l, (expected, got)) in
+                    scalar_and_lanes(kernel, &d, &World::generate(&d, seed), &w).iter().enumerate()
+                {
+                    let diff = max_difference(expected, got);
                     assert!(
                         diff < 1e-4,
                         "kernel {}, setting {s}, seed {seed}, lane {l}: step off by {diff}",
@@ -189,16 +201,8 @@ fn fast_kernel_rollouts_agree_with_the_scalar_rollout_statistically() {
     for kernel in fast_kernels() {
         let (mut close, mut total) = (0, 0);
         for seed in 0..20u64 {
-            let world = World::generate(&d, seed);
             let w = weights(LANES * team, 500 + seed, 1.0);
-            let failed = vec![false; d.n_rovers()];
-            let mut lanes = LaneRollout::new();
-            lanes.run(kernel, &d, &world, &w, LANES, &failed);
-            let mut scalar = Rollout::new();
-            for l in 0..LANES {
-                let (mut expected, mut got) = (Trajectory::default(), Trajectory::default());
-                scalar.run(&d, &world, &w[l * team..(l + 1) * team], &failed, &mut expected);
-                lanes.trajectory(l, &mut got);
+            for (expected, got) in scalar_and_lanes(kernel, &d, &World::generate(&d, seed), &w) {
                 close += (max_difference(&expected, &got) < 1e-3) as usize;
                 total += 1;
             }
