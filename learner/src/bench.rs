@@ -178,13 +178,20 @@ pub struct EndToEnd {
     pub rate: f64,
     /// This rate over the in-process single-thread rate at the same batch size.
     pub speedup: f64,
+    /// This rate over the 1-evaluator-process rate at the same batch size (pool modes).
+    pub vs_one_process: Option<f64>,
     /// Share of the wall time the learner's threads spent writing batches into shared memory
     /// and copying results out (multi-process modes).
     pub transport_share: Option<f64>,
 }
 
+/// The world seed of every end-to-end session. Every mode evaluates the same teams in the same
+/// world: the cost of a team depends on its world (how many rovers come near POIs), so modes
+/// that cycled through different worlds would compare different work.
+const END_TO_END_WORLD: u64 = 100;
+
 /// Team evaluations per second through `backend`, with `clients` threads each evaluating
-/// batches of `teams` teams in its own world, for about `budget`.
+/// batches of `teams` teams in a session of its own (the same world), for about `budget`.
 fn backend_rate(
     backend: &dyn crate::eval::Backend,
     domain: &Domain,
@@ -194,68 +201,98 @@ fn backend_rate(
 ) -> Result<f64, String> {
     let weights = random_weights(domain, teams, 3);
     let failed = vec![false; domain.n_rovers()];
-    let deadline = Instant::now() + budget;
-    let counts: Vec<Result<usize, String>> = std::thread::scope(|scope| {
+    let counts: Vec<Result<(usize, Duration), String>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..clients)
-            .map(|c| {
+            .map(|_| {
                 let (weights, failed) = (&weights, &failed);
-                scope.spawn(move || -> Result<usize, String> {
-                    let mut session = backend.open(domain, 100 + c as u64).map_err(|e| format!("{e:#}"))?;
+                scope.spawn(move || -> Result<(usize, Duration), String> {
+                    let mut session = backend.open(domain, END_TO_END_WORLD).map_err(|e| format!("{e:#}"))?;
                     let mut out = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+                    // The world reaches the evaluators with the first batch: not timed.
                     session.evaluate(weights, failed, RewardKind::Dpp, &mut out).map_err(|e| format!("{e:#}"))?;
+                    let start = Instant::now();
                     let mut done = 0;
-                    while Instant::now() < deadline {
+                    while start.elapsed() < budget {
                         session.evaluate(weights, failed, RewardKind::Dpp, &mut out).map_err(|e| format!("{e:#}"))?;
                         done += teams;
                     }
-                    Ok(done)
+                    Ok((done, start.elapsed()))
                 })
             })
             .collect();
         handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err("client thread panicked".into()))).collect()
     });
-    let start = deadline - budget;
-    let total: usize = counts.into_iter().collect::<Result<Vec<_>, _>>()?.into_iter().sum();
-    Ok(total as f64 / (Instant::now() - start).as_secs_f64())
+    // Every client's own rate, summed: clients start a little apart.
+    let rates = counts.into_iter().collect::<Result<Vec<_>, _>>()?;
+    Ok(rates.iter().map(|&(done, elapsed)| done as f64 / elapsed.as_secs_f64()).sum())
 }
 
-/// In-process single thread, 1 and 2 evaluator processes, at each batch size.
+/// Rounds of the end-to-end measurement: every mode measured once per round, in turn, so a
+/// change in the machine's load reaches every mode alike; rates are medians over rounds.
+const END_TO_END_ROUNDS: usize = 5;
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 { values[n / 2] } else { (values[n / 2 - 1] + values[n / 2]) / 2.0 }
+}
+
+/// In-process single thread, 1 and 2 evaluator processes, at each batch size; `budget` per
+/// mode and batch size, spread over [`END_TO_END_ROUNDS`] interleaved rounds.
 pub fn end_to_end(
     sizes: &[u32],
     budget: Duration,
     kernel: stepstone_evaluator::Kernel,
 ) -> Result<Vec<EndToEnd>, String> {
     let domain = Setting::standard().domain().map_err(|e| e.to_string())?;
+    let local = crate::eval::InProcess { parallel_teams: false, kernel };
+    let mut pools = Vec::new();
+    for processes in [1usize, 2] {
+        let mut options = crate::ipc::PoolOptions::new(processes);
+        options.kernel = kernel;
+        let pool = crate::ipc::ProcessPool::start(options).map_err(|e| format!("{e:#}"))?;
+        pool.wait_for_evaluators(processes, Duration::from_secs(20)).map_err(|e| format!("{e:#}"))?;
+        pools.push((processes, pool));
+    }
+    let slice = budget / END_TO_END_ROUNDS as u32;
     let mut rows = Vec::new();
     for &teams in sizes {
         let teams_usize = teams as usize;
-        let local = crate::eval::InProcess { parallel_teams: false, kernel };
-        let base = backend_rate(&local, &domain, teams_usize, 1, budget)?;
+        // Per mode (in-process, then each pool): rates and transport shares, one per round.
+        let mut rates = vec![Vec::new(); 1 + pools.len()];
+        let mut shares = vec![Vec::new(); pools.len()];
+        for _ in 0..END_TO_END_ROUNDS {
+            rates[0].push(backend_rate(&local, &domain, teams_usize, 1, slice)?);
+            for (k, (processes, pool)) in pools.iter().enumerate() {
+                let before = pool.stats();
+                let wall = Instant::now();
+                // Two clients per process keep a batch queued while another is evaluated.
+                rates[1 + k].push(backend_rate(pool, &domain, teams_usize, 2 * processes, slice)?);
+                let elapsed = wall.elapsed().as_secs_f64();
+                let after = pool.stats();
+                let transport_ns = (after.send_ns - before.send_ns) + (after.receive_ns - before.receive_ns);
+                shares[k].push(transport_ns as f64 / 1e9 / (elapsed * (2 * processes) as f64));
+            }
+        }
+        let base = median(rates[0].clone());
         rows.push(EndToEnd {
             mode: "in-process, 1 thread".into(),
             teams_per_batch: teams,
             rate: base,
             speedup: 1.0,
+            vs_one_process: None,
             transport_share: None,
         });
-        for processes in [1usize, 2] {
-            let mut options = crate::ipc::PoolOptions::new(processes);
-            options.kernel = kernel;
-            let pool = crate::ipc::ProcessPool::start(options).map_err(|e| format!("{e:#}"))?;
-            pool.wait_for_evaluators(processes, Duration::from_secs(20)).map_err(|e| format!("{e:#}"))?;
-            let before = pool.stats();
-            let wall = Instant::now();
-            // Two clients per process keep a batch queued while another is evaluated.
-            let rate = backend_rate(&pool, &domain, teams_usize, 2 * processes, budget)?;
-            let elapsed = wall.elapsed().as_secs_f64();
-            let after = pool.stats();
-            let transport_ns = (after.send_ns - before.send_ns) + (after.receive_ns - before.receive_ns);
+        let one_process = median(rates[1].clone());
+        for (k, (processes, _)) in pools.iter().enumerate() {
+            let rate = median(rates[1 + k].clone());
             rows.push(EndToEnd {
-                mode: format!("{processes} evaluator process{}", if processes == 1 { "" } else { "es" }),
+                mode: format!("{processes} evaluator process{}", if *processes == 1 { "" } else { "es" }),
                 teams_per_batch: teams,
                 rate,
                 speedup: rate / base,
-                transport_share: Some(transport_ns as f64 / 1e9 / (elapsed * (2 * processes) as f64)),
+                vs_one_process: Some(rate / one_process),
+                transport_share: Some(median(shares[k].clone())),
             });
         }
     }

@@ -176,13 +176,16 @@ pub struct BenchArgs {
     #[arg(long)]
     pub no_reference: bool,
     /// End to end instead: D++ team evaluations per second in-process on one thread and
-    /// through 1 and 2 evaluator processes, at 30 and 3000 teams per batch.
+    /// through 1 and 2 evaluator processes, at each of `--sizes` teams per batch.
     #[arg(long)]
     pub end_to_end: bool,
     /// Through the Rust client against the running `stepstone serve --service NAME`
-    /// (standard setting), at 30 and 3000 teams per request.
+    /// (standard setting), at each of `--sizes` teams per request.
     #[arg(long)]
     pub client: Option<String>,
+    /// Teams per batch (per request) of `--end-to-end` and `--client`, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "30,3000")]
+    pub sizes: Vec<u32>,
 }
 
 #[derive(Debug, clap::Args)]

@@ -26,11 +26,14 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
     if args.teams == 0 {
         return Err(Failure::input("--teams: must be at least 1"));
     }
+    if args.sizes.is_empty() || args.sizes.contains(&0) {
+        return Err(Failure::input("--sizes: every batch size must be at least 1"));
+    }
     if let Some(service) = &args.client {
         let mut lines = vec![format!("Rust client against `{service}`, D++, standard setting")];
-        for teams in [30usize, 3000] {
-            let rate =
-                bench::client_rate(service, teams, Duration::from_secs_f64(args.seconds)).map_err(Failure::Runtime)?;
+        for &teams in &args.sizes {
+            let rate = bench::client_rate(service, teams as usize, Duration::from_secs_f64(args.seconds))
+                .map_err(Failure::Runtime)?;
             lines.push(format!("{teams:>6} teams per request: {rate:>10.0} teams/s"));
         }
         return print_line(&lines.join("\n"));
@@ -38,7 +41,7 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
     if args.end_to_end {
         let kernel = super::kernel_arg(args.kernel.as_deref())?;
         let rows =
-            bench::end_to_end(&[30, 3000], Duration::from_secs_f64(args.seconds), kernel).map_err(Failure::Runtime)?;
+            bench::end_to_end(&args.sizes, Duration::from_secs_f64(args.seconds), kernel).map_err(Failure::Runtime)?;
         if args.json {
             return print_line(&serde_json::to_string(&rows).map_err(|e| Failure::runtime(e.to_string()))?);
         }
@@ -47,12 +50,16 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
             kernel.name(),
             crate::results::cpu_model()
         )];
-        lines.push(format!("{:26} {:>6} {:>14} {:>9} {:>10}", "mode", "teams", "teams/s", "speedup", "transport"));
+        lines.push(format!(
+            "{:26} {:>6} {:>14} {:>14} {:>9} {:>10}",
+            "mode", "teams", "teams/s", "vs in-process", "vs 1 proc", "transport"
+        ));
         for r in &rows {
             let share = r.transport_share.map_or("-".to_string(), |s| format!("{:.2}%", 100.0 * s));
+            let vs_one = r.vs_one_process.map_or("-".to_string(), |v| format!("{v:.2}x"));
             lines.push(format!(
-                "{:26} {:>6} {:>14.0} {:>8.2}x {:>10}",
-                r.mode, r.teams_per_batch, r.rate, r.speedup, share
+                "{:26} {:>6} {:>14.0} {:>13.2}x {:>9} {:>10}",
+                r.mode, r.teams_per_batch, r.rate, r.speedup, vs_one, share
             ));
         }
         return print_line(&lines.join("\n"));

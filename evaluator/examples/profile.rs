@@ -1,0 +1,51 @@
+//! A fixed amount of work for instruction-count profiling: `batches` batches of 30 random
+//! teams of the standard setting (12 rovers, 10 POIs, coupling 3), one reward kind, one
+//! kernel. Counts, unlike times, repeat on a noisy machine:
+//!
+//! ```sh
+//! cargo build --release -p stepstone-evaluator --example profile
+//! valgrind --tool=callgrind target/release/examples/profile avx2 dpp 100
+//! ```
+//! (valgrind cannot run AVX-512 code; the AVX2 kernel's counts stand in for it.)
+
+#![allow(clippy::print_stdout)]
+
+use stepstone_evaluator::{Batch, Evaluator, Kernel};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let kernel = args.first().map_or(Some(Kernel::best()), |k| Kernel::from_name(k)).ok_or("unknown kernel")?;
+    let kind = match args.get(1).map_or("dpp", String::as_str) {
+        "g" => RewardKind::G,
+        "d" => RewardKind::D,
+        "dpp" => RewardKind::Dpp,
+        other => return Err(format!("unknown reward kind {other:?} (g, d, dpp)").into()),
+    };
+    let batches: usize = args.get(2).map_or(Ok(100), |b| b.parse())?;
+    let domain = Domain::from_toml("rovers = [12]\npois = 10\ncoupling = 3")?;
+    let mut evaluator = Evaluator::for_seed(&domain, 1).with_kernel(kernel).ok_or("kernel does not run here")?;
+    let teams = 30;
+    // A cheap deterministic spread of weights in about [-2, 2].
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let weights: Vec<f32> = (0..teams * evaluator.team_len())
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 22) as f32 - 2.0
+        })
+        .collect();
+    let failed = vec![false; domain.n_rovers()];
+    let batch = Batch { weights: &weights, failed: &failed, kind };
+    let mut out = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+    let start = std::time::Instant::now();
+    let mut checksum = 0.0f64;
+    for _ in 0..batches {
+        evaluator.evaluate(&batch, &mut out)?;
+        checksum += out.iter().map(|a| (a.g + a.d + a.dpp) as f64).sum::<f64>();
+    }
+    let per_team = start.elapsed().as_secs_f64() / (batches * teams) as f64;
+    println!("{} {:?}: {:.2} us per team (checksum {checksum:.6})", kernel.name(), kind, per_team * 1e6);
+    Ok(())
+}
