@@ -176,18 +176,25 @@ mod avx512 {
             // SAFETY: lane l reads rows[l * row_len + 16 b .. + 16], inside `rows` since
             // 16 b + 16 <= row_len; the caller runs with AVX-512F.
             unsafe {
-                let r: [__m512; 16] = std::array::from_fn(|l| _mm512_loadu_ps(rows.as_ptr().add(l * row_len + 16 * b)));
+                // Plain loops, not `std::array::from_fn`: its closures were compiled apart,
+                // without AVX-512, and every load became a function call.
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (l, row) in r.iter_mut().enumerate() {
+                    *row = _mm512_loadu_ps(rows.as_ptr().add(l * row_len + 16 * b));
+                }
                 // Stage 1, within 128-bit lanes: pairs of rows interleaved.
-                let t: [__m512; 16] = std::array::from_fn(|i| {
+                let mut t = [_mm512_setzero_ps(); 16];
+                for (i, x) in t.iter_mut().enumerate() {
                     let (a, c) = (r[i & !1], r[i | 1]);
-                    if i % 2 == 0 { _mm512_unpacklo_ps(a, c) } else { _mm512_unpackhi_ps(a, c) }
-                });
+                    *x = if i % 2 == 0 { _mm512_unpacklo_ps(a, c) } else { _mm512_unpackhi_ps(a, c) };
+                }
                 // Stage 2: u[4q + c] holds, in 128-bit lane k, column 4k + c of rows 4q..4q+4.
-                let u: [__m512; 16] = std::array::from_fn(|i| {
+                let mut u = [_mm512_setzero_ps(); 16];
+                for (i, x) in u.iter_mut().enumerate() {
                     let (q, c) = (i / 4, i % 4);
                     let (a, d) = (t[4 * q + c / 2], t[4 * q + 2 + c / 2]);
-                    if c % 2 == 0 { _mm512_shuffle_ps::<0x44>(a, d) } else { _mm512_shuffle_ps::<0xEE>(a, d) }
-                });
+                    *x = if c % 2 == 0 { _mm512_shuffle_ps::<0x44>(a, d) } else { _mm512_shuffle_ps::<0xEE>(a, d) };
+                }
                 // Stages 3 and 4: gather the four 128-bit lanes of each column.
                 for c in 0..4 {
                     let v0 = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
@@ -323,18 +330,23 @@ mod avx2 {
                 // `rows` since 8 b + 8 <= row_len; out[8 b + j] has 16 floats, of which this
                 // writes 8 from 8 half. The caller runs with AVX.
                 unsafe {
-                    let r: [__m256; 8] =
-                        std::array::from_fn(|i| _mm256_loadu_ps(rows.as_ptr().add((8 * half + i) * row_len + 8 * b)));
-                    let t: [__m256; 8] = std::array::from_fn(|i| {
+                    // Plain loops, not `std::array::from_fn` (see the AVX-512 transpose).
+                    let mut r = [_mm256_setzero_ps(); 8];
+                    for (i, row) in r.iter_mut().enumerate() {
+                        *row = _mm256_loadu_ps(rows.as_ptr().add((8 * half + i) * row_len + 8 * b));
+                    }
+                    let mut t = [_mm256_setzero_ps(); 8];
+                    for (i, x) in t.iter_mut().enumerate() {
                         let (a, c) = (r[i & !1], r[i | 1]);
-                        if i % 2 == 0 { _mm256_unpacklo_ps(a, c) } else { _mm256_unpackhi_ps(a, c) }
-                    });
+                        *x = if i % 2 == 0 { _mm256_unpacklo_ps(a, c) } else { _mm256_unpackhi_ps(a, c) };
+                    }
                     // u[4q + c] holds, in 128-bit lane k, column 4k + c of rows 4q..4q+4.
-                    let u: [__m256; 8] = std::array::from_fn(|i| {
+                    let mut u = [_mm256_setzero_ps(); 8];
+                    for (i, x) in u.iter_mut().enumerate() {
                         let (q, c) = (i / 4, i % 4);
                         let (a, d) = (t[4 * q + c / 2], t[4 * q + 2 + c / 2]);
-                        if c % 2 == 0 { _mm256_shuffle_ps::<0x44>(a, d) } else { _mm256_shuffle_ps::<0xEE>(a, d) }
-                    });
+                        *x = if c % 2 == 0 { _mm256_shuffle_ps::<0x44>(a, d) } else { _mm256_shuffle_ps::<0xEE>(a, d) };
+                    }
                     for c in 0..4 {
                         let low = _mm256_permute2f128_ps::<0x20>(u[c], u[4 + c]);
                         let high = _mm256_permute2f128_ps::<0x31>(u[c], u[4 + c]);

@@ -16,12 +16,17 @@
 //!   stands with its copies, so `G(z_+nvec,i)` depends on `nvec` only through
 //!   `min(nvec[tau], cap[tau])`; the D++ sweep computes each distinct value once.
 //!
+//! One rover type (the homogeneous domain) takes its own path, `one_type`: the same values
+//! from less bookkeeping (see there). Tests compare the two paths bit for bit.
+//!
 //! Sums run in the same order as in [`crate::reference`] (types in order, distances ascending
 //! within a type; POIs in order; states in order).
 
 use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardParams, TimeAggregation};
 
 use crate::trajectory::Trajectory;
+
+mod one_type;
 
 /// POIs as parallel slices.
 #[derive(Clone, Copy, Debug)]
@@ -154,16 +159,11 @@ pub struct RewardEngine {
     observed: Vec<Observed>,
     /// `sum(req)`, the divisor of the mean distance.
     total_required: f32,
-    /// Scratch of the one-type path: per variant, per POI; per sighting, per variant.
-    variant_poi: Vec<f32>,
-    variant_block: Vec<f32>,
+    /// The one-type (homogeneous) path.
+    one: one_type::OneType,
     /// Never take the one-type path (tests check that both paths give the same bits).
     general_only: bool,
 }
-
-/// The one-type path handles requirements up to this plus one (D++ then needs at most this
-/// many copies); larger ones take the general path.
-const MAX_SWEPT_COPIES: usize = 8;
 
 impl RewardEngine {
     pub fn new() -> RewardEngine {
@@ -215,27 +215,15 @@ impl RewardEngine {
         let n = rover_types.len();
         debug_assert_eq!(out.len(), n);
         debug_assert!(rover_types.iter().all(|&t| (t as usize) < params.n_types()));
+        if !self.general_only && one_type::OneType::handles(params) {
+            return self.one.score(pois, n_counted, observed, n, params, kind, out);
+        }
         let g = self.build(pois, n_counted, observed, rover_types, params);
         for (i, agent) in out.iter_mut().enumerate() {
             *agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
             if kind == RewardKind::G || self.sightings[i].is_empty() {
                 // A rover that never observes a POI changes no counterfactual: D = 0 and
                 // every D++^n = 0, so Algorithm 3/4 returns D with c_i = 0.
-                continue;
-            }
-            if !self.general_only
-                && self.requirements.len() == 1
-                && (self.requirements[0] as usize) <= MAX_SWEPT_COPIES + 1
-            {
-                let (d, dpp) = self.one_type(i, g, pois, params, kind);
-                agent.d = d;
-                agent.g_computed = 2;
-                if let Some((dpp, c, computed)) = dpp {
-                    agent.dpp = dpp;
-                    agent.c = c;
-                    agent.g_calls = kind.logical_g_calls(c);
-                    agent.g_computed += computed;
-                }
                 continue;
             }
             let ty = rover_types[i] as usize;
@@ -414,13 +402,20 @@ impl RewardEngine {
             let p = run[0].poi as usize;
             let base = &self.base_obs[p * n_states..(p + 1) * n_states];
             let untouched = self.untouched_max(p, base, run, params);
-            scratch[p] = aggregate_replaced(params.time_aggregation, base, untouched, run, |r| {
-                let change = match change {
-                    Change::Add { copies, .. } => Change::Add { copies, distance: run[r].distance },
-                    other => other,
-                };
-                self.observation(p * n_states + run[r].state as usize, pois.value[p], params, change)
-            });
+            scratch[p] = aggregate_replaced(
+                params.time_aggregation,
+                base,
+                untouched,
+                run.len(),
+                |r| run[r].state as usize,
+                |r| {
+                    let change = match change {
+                        Change::Add { copies, .. } => Change::Add { copies, distance: run[r].distance },
+                        other => other,
+                    };
+                    self.observation(p * n_states + run[r].state as usize, pois.value[p], params, change)
+                },
+            );
         }
         let total = scratch.iter().sum();
         self.scratch_poi = scratch;
@@ -447,121 +442,6 @@ impl RewardEngine {
             }
             m
         })
-    }
-
-    /// D and, for [`RewardKind::Dpp`], Algorithm 3 for rover `i` of a one-type team whose
-    /// requirement is at most `MAX_SWEPT_COPIES + 1`: every counterfactual rover `i` can need
-    /// (itself removed; 1 ..= `req - 1` copies added, more copies score the same) in one pass
-    /// over its sightings. The same sums in the same order as [`RewardEngine::counterfactual`]
-    /// with [`RewardEngine::observation_one_type`], so the same bits; `G computed` counts the
-    /// distinct counterfactuals Algorithm 3 asks for, as the general path does.
-    fn one_type(
-        &mut self,
-        i: usize,
-        g: f32,
-        pois: PoiView<'_>,
-        params: &RewardParams,
-        kind: RewardKind,
-    ) -> (f32, Option<(f32, u32, u32)>) {
-        let n_states = self.n_states;
-        let n_pois = pois.len();
-        let need = self.requirements[0] as usize;
-        let cap = need.saturating_sub(1);
-        // Variant 0 removes rover i; variant n adds n copies at its position.
-        let variants = if kind == RewardKind::Dpp { 1 + cap } else { 1 };
-        let mut poi_values = std::mem::take(&mut self.variant_poi);
-        poi_values.clear();
-        for _ in 0..variants {
-            poi_values.extend_from_slice(&self.base_poi);
-        }
-        let mut block_values = std::mem::take(&mut self.variant_block);
-        for run in self.sightings[i].chunk_by(|a, b| a.poi == b.poi) {
-            let p = run[0].poi as usize;
-            block_values.clear();
-            for seen in run {
-                let block = p * n_states + seen.state as usize;
-                self.block_variants(block, pois.value[p], params, i as u32, seen.distance, variants, &mut block_values);
-            }
-            let base = &self.base_obs[p * n_states..(p + 1) * n_states];
-            // Once for every variant.
-            let untouched = self.untouched_max(p, base, run, params);
-            for v in 0..variants {
-                poi_values[v * n_pois + p] = aggregate_replaced(params.time_aggregation, base, untouched, run, |r| {
-                    block_values[r * variants + v]
-                });
-            }
-        }
-        self.variant_block = block_values;
-        let total = |v: usize| -> f32 { poi_values[v * n_pois..(v + 1) * n_pois].iter().sum() };
-        let d = g - total(0);
-        let dpp = (kind == RewardKind::Dpp).then(|| {
-            let n_rovers = self.composition[0];
-            if n_rovers == 1 {
-                return (d, 0, 0);
-            }
-            // G with n copies added, n >= 1: saturated at `cap` copies (0 copies is G).
-            // With no copy that can matter (req = 1), the general path's counterfactual with 0
-            // copies re-adds the real values in the real order: G itself, bit for bit.
-            let with_copies = |n: u32| if cap == 0 { g } else { total(n.min(cap as u32) as usize) };
-            let full = n_rovers - 1;
-            let full_value = (with_copies(full) - g) / full as f32;
-            if full_value <= d {
-                return (d, 0, 1);
-            }
-            let mut c = 0u32;
-            let result = loop {
-                c += 1;
-                let value = (with_copies(c) - g) / c as f32;
-                if value > d {
-                    break value;
-                }
-                if c == full {
-                    break d;
-                }
-            };
-            // Distinct saturated copy counts asked for: min(full, cap), then min(n, cap) for
-            // n = 1..=c (nondecreasing, so min(c, cap) distinct values when cap >= 1).
-            let swept = c.min(cap as u32);
-            let computed = if cap == 0 { 1 } else { swept + u32::from(full.min(cap as u32) > swept) };
-            (result, c, computed)
-        });
-        self.variant_poi = poi_values;
-        (d, dpp)
-    }
-
-    /// The values of one block for rover `rover` (at clamped distance `distance`) removed
-    /// (`out[0]`) and with 1 ..= `variants - 1` copies added, appended to `out`: exactly what
-    /// [`RewardEngine::observation_one_type`] gives for each change.
-    #[allow(clippy::too_many_arguments)]
-    #[inline]
-    fn block_variants(
-        &self,
-        block: usize,
-        value: f32,
-        params: &RewardParams,
-        rover: u32,
-        distance: f32,
-        variants: usize,
-        out: &mut Vec<f32>,
-    ) {
-        let need = self.requirements[0] as usize;
-        let count = self.count[block] as usize;
-        let stored = count.min(need + 1);
-        let start = block * self.slots;
-        let distances = &self.top_distance[start..start + stored];
-        let finish = |sum: f32| block_value(params, self.total_required, value, sum);
-        out.push(if count <= need {
-            0.0
-        } else {
-            finish(add_nearest_without(0.0, distances, &self.top_rover[start..start + stored], rover, need))
-        });
-        for extra in 1..variants {
-            out.push(if count + extra < need {
-                0.0
-            } else {
-                finish(add_nearest_with_copies(0.0, distances, need, extra, distance))
-            });
-        }
     }
 
     /// Algorithm 3 (one type) or 4 (several) for rover `i`: `(reward, c_i, G computed)`.
@@ -711,24 +591,26 @@ fn insert_sorted(distances: &mut [f32], rovers: &mut [u32], len: usize, distance
     rovers[pos] = rover;
 }
 
-/// One POI's time aggregate with the states of `run` (by state) taking `value_at(r)` for
-/// `run[r]` and the others their real values `base`; each `value_at(r)` is asked once. With
-/// `Max` and `untouched` (the maximum over the other states), a fold of the run's values onto
-/// it: `max` is exact, so the order does not change a bit.
+/// One POI's time aggregate with `len` of its states, `state_at(r)` ascending for
+/// `r = 0..len`, taking `value_at(r)` and the others their real values `base`; each
+/// `value_at(r)` is asked once. With `Max` and `untouched` (the maximum over the other
+/// states), a fold of the replaced values onto it: `max` is exact, so the order does not
+/// change a bit.
 #[inline]
 fn aggregate_replaced(
     aggregation: TimeAggregation,
     base: &[f32],
     untouched: Option<f32>,
-    run: &[Sighting],
+    len: usize,
+    state_at: impl Fn(usize) -> usize,
     mut value_at: impl FnMut(usize) -> f32,
 ) -> f32 {
     if let Some(untouched) = untouched {
-        return (0..run.len()).map(value_at).fold(untouched, f32::max);
+        return (0..len).map(value_at).fold(untouched, f32::max);
     }
     let mut next = 0;
     let values = base.iter().enumerate().map(|(si, &b)| {
-        if next < run.len() && run[next].state as usize == si {
+        if next < len && state_at(next) == si {
             next += 1;
             value_at(next - 1)
         } else {

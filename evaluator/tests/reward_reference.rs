@@ -109,6 +109,69 @@ proptest! {
     }
 }
 
+/// One rover type, every requirement the one-type path takes (1..=9), rovers crowded into a
+/// small square so that large requirements are met.
+fn crowded_one_type_case() -> impl Strategy<Value = Case> {
+    (1u32..=9, 1usize..=12, 1usize..=4, 1usize..=4, any::<bool>()).prop_flat_map(|(need, n, n_pois, n_states, snap)| {
+        let coord = move || (0.0f32..6.0).prop_map(move |v| if snap { (v * 2.0).round() / 2.0 } else { v });
+        (
+            prop::collection::vec((coord(), coord(), 1u32..=10), n_pois),
+            prop::collection::vec(prop::collection::vec((coord(), coord()), n), n_states),
+            0usize..3,
+            any::<bool>(),
+        )
+            .prop_map(move |(pois, states, time, mean)| {
+                let mut params = RewardParams::with_coupling(need);
+                params.time_aggregation = [TimeAggregation::Max, TimeAggregation::Final, TimeAggregation::Sum][time];
+                if !mean {
+                    params.distance_aggregation = DistanceAggregation::Sum;
+                }
+                Case {
+                    pois: pois.into_iter().map(|(x, y, v)| (x, y, v as f32)).collect(),
+                    states: states.into_iter().map(|s| s.into_iter().map(|(x, y)| [x, y]).collect()).collect(),
+                    types: vec![0; n],
+                    params,
+                }
+            })
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(1500))]
+    /// The one-type path (one copy of its code per requirement) gives the general path's
+    /// bits for every requirement it takes.
+    #[test]
+    fn one_type_path_equals_general_path_for_every_requirement(case in crowded_one_type_case()) {
+        for kind in RewardKind::ALL {
+            let ((g1, one), (g2, general)) = (case.fast(kind), case.general(kind));
+            prop_assert_eq!(g1.to_bits(), g2.to_bits());
+            for (i, (a, b)) in one.iter().zip(&general).enumerate() {
+                prop_assert_eq!(
+                    (a.d.to_bits(), a.dpp.to_bits(), a.c, a.g_calls, a.g_computed),
+                    (b.d.to_bits(), b.dpp.to_bits(), b.c, b.g_calls, b.g_computed),
+                    "rover {}, {:?}: one-type {:?}, general {:?}", i, kind, a, b
+                );
+            }
+        }
+    }
+}
+
+/// The crowded cases do exercise large requirements: many of them have G > 0.
+#[test]
+fn crowded_cases_often_meet_large_requirements() {
+    use proptest::strategy::ValueTree;
+    let mut runner = proptest::test_runner::TestRunner::deterministic();
+    let (mut large, mut met) = (0, 0);
+    for _ in 0..2000 {
+        let case = crowded_one_type_case().new_tree(&mut runner).unwrap().current();
+        if case.params.requirements[0] >= 6 {
+            large += 1;
+            met += usize::from(case.fast(RewardKind::G).0 > 0.0);
+        }
+    }
+    assert!(met * 5 >= large, "G > 0 in {met} of {large} cases with a requirement of 6 or more");
+}
+
 fn homogeneous(coupling: u32, pois: Vec<(f32, f32, f32)>, states: Vec<Vec<[f32; 2]>>) -> Case {
     let n = states[0].len();
     Case { pois, states, types: vec![0; n], params: RewardParams::with_coupling(coupling) }

@@ -1,0 +1,401 @@
+//! The one-type (homogeneous) path of the reward engine: G, D and every D++ counterfactual of
+//! a rover from the observations, with the same sums in the same order as the general path
+//! (so the same bits; the property tests compare the two).
+//!
+//! Per observed (POI, state) block it keeps the closest `req + 1` observers, ascending. A
+//! rover's counterfactuals change a block only where the rover is one of the `req` closest:
+//! - removed from a block where it ranks `r >= req`, the `req` closest are the same;
+//! - with `n` copies at its own distance added where it ranks `r >= req`, every one of the
+//!   `req` closest is at most its distance, so they stay the closest.
+//!
+//! So each rover keeps only the blocks where it ranks below `req` (its *sightings*, with the
+//! rank), at most `req` per block; its removed and copied values come straight from the
+//! block's sorted distances and its rank.
+
+use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardParams, TimeAggregation};
+
+use super::{Observed, PoiView, aggregate_replaced, aggregate_time, block_value};
+
+/// The one-type path handles requirements up to this; larger ones take the general path.
+/// D++ then needs at most `MAX_REQUIREMENT - 1` copies of a rover (more score the same).
+pub(super) const MAX_REQUIREMENT: usize = 9;
+
+/// One observed (POI, state) block.
+#[derive(Clone, Copy, Debug, Default)]
+struct Block {
+    poi: u32,
+    state: u32,
+    /// Observers within the radius.
+    count: u32,
+}
+
+/// A block where a rover is one of the `req` closest observers.
+#[derive(Clone, Copy, Debug, Default)]
+struct Sight {
+    /// Index into the observed blocks.
+    block: u32,
+    /// The rover's rank among the block's observers (0 = closest), below `req`.
+    rank: u32,
+}
+
+/// Reusable state of the one-type path; steady state allocates nothing.
+#[derive(Clone, Debug, Default)]
+pub(super) struct OneType {
+    total_required: f32,
+    n_states: usize,
+    blocks: Vec<Block>,
+    /// Per block, `req + 1` slots: the closest observers' clamped distances, ascending, and
+    /// their rovers.
+    distance: Vec<f32>,
+    rover: Vec<u32>,
+    /// Per (POI, counted state), dense: the real team's observation value.
+    base_obs: Vec<f32>,
+    /// Per POI: the real team's time aggregate, and (with `Max`) the first state attaining it.
+    base_poi: Vec<f32>,
+    base_best: Vec<u32>,
+    /// Per rover: whether it observes anything at all (for the `G computed` count).
+    observes: Vec<bool>,
+    /// Rover `j`'s sightings are `sights[offsets[j]..offsets[j + 1]]`, by POI, then state.
+    offsets: Vec<u32>,
+    cursor: Vec<u32>,
+    sights: Vec<Sight>,
+    /// Per variant, per POI: the changed team's time aggregates.
+    variant_poi: Vec<f32>,
+    /// Per sighting of one POI run, per variant (aggregations other than `Max`).
+    run_values: Vec<f32>,
+}
+
+impl OneType {
+    /// Whether this path handles `params` (one type, requirement at most [`MAX_REQUIREMENT`]).
+    pub(super) fn handles(params: &RewardParams) -> bool {
+        params.requirements.len() == 1 && (1..=MAX_REQUIREMENT as u32).contains(&params.requirements[0])
+    }
+
+    /// Scores one team (see [`super::RewardEngine::score_observed`]).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn score(
+        &mut self,
+        pois: PoiView<'_>,
+        n_counted: usize,
+        observed: &[Observed],
+        n_rovers: usize,
+        params: &RewardParams,
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> f32 {
+        // One copy per requirement: loops over the closest observers then have constant trip
+        // counts (unrolled, no bounds checks).
+        macro_rules! dispatch {
+            ($($need:literal)*) => {
+                match params.requirements[0] {
+                    $($need => self.score_with::<$need>(pois, n_counted, observed, n_rovers, params, kind, out),)*
+                    _ => unreachable!("OneType::handles checked the requirement"),
+                }
+            };
+        }
+        const _: () = assert!(MAX_REQUIREMENT == 9);
+        dispatch!(1 2 3 4 5 6 7 8 9)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn score_with<const NEED: usize>(
+        &mut self,
+        pois: PoiView<'_>,
+        n_counted: usize,
+        observed: &[Observed],
+        n_rovers: usize,
+        params: &RewardParams,
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> f32 {
+        let g = self.build::<NEED>(pois, n_counted, observed, n_rovers, params);
+        for (i, agent) in out.iter_mut().enumerate() {
+            *agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
+            if kind == RewardKind::G || !self.observes[i] {
+                // A rover that never observes a POI changes no counterfactual: D = 0 and
+                // every D++^n = 0, so Algorithm 3 returns D with c_i = 0.
+                continue;
+            }
+            let (d, dpp) = self.rover::<NEED>(i, g, pois, params, kind, n_rovers as u32);
+            agent.d = d;
+            agent.g_computed = 2;
+            if let Some((dpp, c, computed)) = dpp {
+                agent.dpp = dpp;
+                agent.c = c;
+                agent.g_calls = kind.logical_g_calls(c);
+                agent.g_computed += computed;
+            }
+        }
+        g
+    }
+
+    /// Builds the blocks and sightings from the observations (by POI, state, rover) and
+    /// returns `G(z)`.
+    fn build<const NEED: usize>(
+        &mut self,
+        pois: PoiView<'_>,
+        n_states: usize,
+        observed: &[Observed],
+        n_rovers: usize,
+        params: &RewardParams,
+    ) -> f32 {
+        let (need, stride) = (NEED, NEED + 1);
+        self.total_required = params.total_required() as f32;
+        self.n_states = n_states;
+        self.blocks.clear();
+        self.distance.clear();
+        self.rover.clear();
+        self.base_obs.clear();
+        self.base_obs.resize(pois.len() * n_states, 0.0);
+        self.observes.clear();
+        self.observes.resize(n_rovers, false);
+        // Sightings per rover, counted first (cursor), then placed.
+        self.cursor.clear();
+        self.cursor.resize(n_rovers, 0);
+        // Each block's closest observers in fixed-size locals, then stored once: a plain loop
+        // over the observations (`chunk_by` and per-block `resize` cost more than the work).
+        let min_distance = params.min_distance;
+        let mut k = 0;
+        while k < observed.len() {
+            let (p, si) = (observed[k].poi, observed[k].state);
+            let mut top_distance = [f32::INFINITY; MAX_REQUIREMENT + 1];
+            let mut top_rover = [u32::MAX; MAX_REQUIREMENT + 1];
+            let mut count = 0usize;
+            while k < observed.len() && observed[k].poi == p && observed[k].state == si {
+                let seen = observed[k];
+                // (Not `f32::max`: its NaN handling cost 14 instructions; distances are never NaN.)
+                let distance = if seen.distance < min_distance { min_distance } else { seen.distance };
+                // Stable insertion into the ascending `stride` closest: equal distances keep
+                // their arrival order, the farthest drops off.
+                let mut pos = count.min(stride);
+                while pos > 0 && top_distance[pos - 1] > distance {
+                    if pos < stride {
+                        top_distance[pos] = top_distance[pos - 1];
+                        top_rover[pos] = top_rover[pos - 1];
+                    }
+                    pos -= 1;
+                }
+                if pos < stride {
+                    top_distance[pos] = distance;
+                    top_rover[pos] = seen.rover;
+                }
+                self.observes[seen.rover as usize] = true;
+                count += 1;
+                k += 1;
+            }
+            let (p, si) = (p as usize, si as usize);
+            if count >= need {
+                let sum = top_distance[..need].iter().fold(0.0f32, |s, &d| s + d);
+                self.base_obs[p * n_states + si] = block_value(params, self.total_required, pois.value[p], sum);
+            }
+            for &j in &top_rover[..count.min(need)] {
+                self.cursor[j as usize] += 1;
+            }
+            self.distance.extend_from_slice(&top_distance[..stride]);
+            self.rover.extend_from_slice(&top_rover[..stride]);
+            self.blocks.push(Block { poi: p as u32, state: si as u32, count: count as u32 });
+        }
+        self.offsets.clear();
+        self.offsets.push(0);
+        let mut total = 0u32;
+        for c in &mut self.cursor {
+            let start = total;
+            total += *c;
+            *c = start;
+            self.offsets.push(total);
+        }
+        self.sights.clear();
+        self.sights.resize(total as usize, Sight::default());
+        for (b, block) in self.blocks.iter().enumerate() {
+            let rovers = &self.rover[b * stride..b * stride + (block.count as usize).min(need)];
+            for (rank, &j) in rovers.iter().enumerate() {
+                let at = &mut self.cursor[j as usize];
+                self.sights[*at as usize] = Sight { block: b as u32, rank: rank as u32 };
+                *at += 1;
+            }
+        }
+        self.base_poi.clear();
+        self.base_best.clear();
+        for p in 0..pois.len() {
+            // (No counted states at all is possible: T = 0 without the initial state.)
+            let values = &self.base_obs[p * n_states..(p + 1) * n_states];
+            let aggregate = aggregate_time(params.time_aggregation, values.iter().copied());
+            self.base_poi.push(aggregate);
+            self.base_best.push(values.iter().position(|&v| v == aggregate).unwrap_or(0) as u32);
+        }
+        self.base_poi.iter().sum()
+    }
+
+    /// The values of the block of `sight` with its rover removed (`out[0]`) and with
+    /// `1..variants` copies of it added (`out[n]`): exactly the general path's values. Slots
+    /// from `variants` on are left meaningless.
+    #[inline]
+    fn variants<const NEED: usize>(
+        &self,
+        sight: Sight,
+        value: f32,
+        params: &RewardParams,
+        variants: usize,
+        out: &mut [f32; MAX_REQUIREMENT],
+    ) {
+        let (need, stride) = (NEED, NEED + 1);
+        let count = self.blocks[sight.block as usize].count as usize;
+        let start = sight.block as usize * stride;
+        let d = &self.distance[start..start + stride];
+        let r = sight.rank as usize;
+        // The distance sums first, then every division at once (in SIMD lanes; division is
+        // correctly rounded there too).
+        let mut sums = [1.0f32; MAX_REQUIREMENT];
+        let mut observed = [false; MAX_REQUIREMENT];
+        // Removed: the `need` closest of the others, ascending.
+        if count > need {
+            let mut sum = 0.0f32;
+            for (k, &dk) in d.iter().enumerate() {
+                if k != r {
+                    sum += dk;
+                }
+            }
+            (sums[0], observed[0]) = (sum, true);
+        }
+        if variants > 1 {
+            // With copies: the closest up to the rover itself, then copies at its distance,
+            // then the next ones (equal distances are equal values, so which of them comes
+            // first does not change a bit).
+            let mut with_copies = 0.0f32;
+            for &dk in &d[..=r] {
+                with_copies += dk;
+            }
+            let room = need - (r + 1);
+            for n in 1..variants {
+                if n <= room {
+                    with_copies += d[r];
+                }
+                if count + n >= need {
+                    let mut sum = with_copies;
+                    for &dk in &d[r + 1..need - n.min(room)] {
+                        sum += dk;
+                    }
+                    (sums[n], observed[n]) = (sum, true);
+                }
+            }
+        }
+        let mean = params.distance_aggregation == DistanceAggregation::Mean;
+        let total = self.total_required;
+        for ((slot, &sum), &seen) in out.iter_mut().zip(&sums).zip(&observed) {
+            let x = if mean { value / (sum / total) } else { value / sum };
+            *slot = if seen { x } else { 0.0 };
+        }
+    }
+
+    /// D and, for [`RewardKind::Dpp`], Algorithm 3 for rover `i`: `(D, (D++, c_i, G computed))`.
+    fn rover<const NEED: usize>(
+        &mut self,
+        i: usize,
+        g: f32,
+        pois: PoiView<'_>,
+        params: &RewardParams,
+        kind: RewardKind,
+        n_rovers: u32,
+    ) -> (f32, Option<(f32, u32, u32)>) {
+        let n_states = self.n_states;
+        let n_pois = pois.len();
+        let cap = NEED - 1;
+        // Variant 0 removes rover i; variant n adds n copies at its position.
+        let variants = if kind == RewardKind::Dpp { 1 + cap } else { 1 };
+        let mut poi_values = std::mem::take(&mut self.variant_poi);
+        poi_values.clear();
+        for _ in 0..variants {
+            poi_values.extend_from_slice(&self.base_poi);
+        }
+        let mut run_values = std::mem::take(&mut self.run_values);
+        let sights = &self.sights[self.offsets[i] as usize..self.offsets[i + 1] as usize];
+        let poi_of = |s: &Sight| self.blocks[s.block as usize].poi;
+        let state_of = |s: &Sight| self.blocks[s.block as usize].state as usize;
+        for run in sights.chunk_by(|a, b| poi_of(a) == poi_of(b)) {
+            let p = poi_of(&run[0]) as usize;
+            let base = &self.base_obs[p * n_states..(p + 1) * n_states];
+            let mut values = [0.0f32; MAX_REQUIREMENT];
+            if params.time_aggregation == TimeAggregation::Max {
+                // max is exact: the maximum of the same values in any order has the same bits.
+                let mut best = [f32::NEG_INFINITY; MAX_REQUIREMENT];
+                let mut touches_best = false;
+                for &s in run {
+                    self.variants::<NEED>(s, pois.value[p], params, variants, &mut values);
+                    for (m, &v) in best.iter_mut().zip(&values) {
+                        *m = m.max(v);
+                    }
+                    touches_best |= state_of(&s) == self.base_best[p] as usize;
+                }
+                let untouched = if touches_best {
+                    // The real maximum over the states the run leaves alone.
+                    let mut next = 0;
+                    let mut m = 0.0f32;
+                    for (si, &b) in base.iter().enumerate() {
+                        if next < run.len() && state_of(&run[next]) == si {
+                            next += 1;
+                        } else {
+                            m = m.max(b);
+                        }
+                    }
+                    m
+                } else {
+                    self.base_poi[p]
+                };
+                for (v, &m) in best[..variants].iter().enumerate() {
+                    poi_values[v * n_pois + p] = m.max(untouched);
+                }
+            } else {
+                run_values.clear();
+                for &s in run {
+                    self.variants::<NEED>(s, pois.value[p], params, variants, &mut values);
+                    run_values.extend_from_slice(&values[..variants]);
+                }
+                for v in 0..variants {
+                    poi_values[v * n_pois + p] = aggregate_replaced(
+                        params.time_aggregation,
+                        base,
+                        None,
+                        run.len(),
+                        |r| state_of(&run[r]),
+                        |r| run_values[r * variants + v],
+                    );
+                }
+            }
+        }
+        self.run_values = run_values;
+        let total = |v: usize| -> f32 { poi_values[v * n_pois..(v + 1) * n_pois].iter().sum() };
+        let d = g - total(0);
+        let dpp = (kind == RewardKind::Dpp).then(|| {
+            if n_rovers == 1 {
+                return (d, 0, 0);
+            }
+            // G with n copies added, n >= 1: saturated at `cap` copies (0 copies is G).
+            // With no copy that can matter (req = 1), the general path's counterfactual with 0
+            // copies re-adds the real values in the real order: G itself, bit for bit.
+            let with_copies = |n: u32| if cap == 0 { g } else { total(n.min(cap as u32) as usize) };
+            let full = n_rovers - 1;
+            let full_value = (with_copies(full) - g) / full as f32;
+            if full_value <= d {
+                return (d, 0, 1);
+            }
+            let mut c = 0u32;
+            let result = loop {
+                c += 1;
+                let value = (with_copies(c) - g) / c as f32;
+                if value > d {
+                    break value;
+                }
+                if c == full {
+                    break d;
+                }
+            };
+            // Distinct saturated copy counts asked for: min(full, cap), then min(n, cap) for
+            // n = 1..=c (nondecreasing, so min(c, cap) distinct values when cap >= 1).
+            let swept = c.min(cap as u32);
+            let computed = if cap == 0 { 1 } else { swept + u32::from(full.min(cap as u32) > swept) };
+            (result, c, computed)
+        });
+        self.variant_poi = poi_values;
+        (d, dpp)
+    }
+}
