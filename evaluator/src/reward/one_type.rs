@@ -238,46 +238,41 @@ impl OneType {
         variants: usize,
         out: &mut [f32; MAX_REQUIREMENT],
     ) {
-        let (need, stride) = (NEED, NEED + 1);
+        let stride = NEED + 1;
         let count = self.blocks[sight.block as usize].count as usize;
         let start = sight.block as usize * stride;
         let d = &self.distance[start..start + stride];
         let r = sight.rank as usize;
         // The distance sums first, then every division at once (in SIMD lanes; division is
-        // correctly rounded there too).
+        // correctly rounded there too). The sums are branch-free selects over `NEED`
+        // positions, in the general path's order: adding `+0.0` for a skipped position leaves
+        // a positive partial sum exactly as it was.
         let mut sums = [1.0f32; MAX_REQUIREMENT];
         let mut observed = [false; MAX_REQUIREMENT];
-        // Removed: the `need` closest of the others, ascending.
-        if count > need {
-            let mut sum = 0.0f32;
-            for (k, &dk) in d.iter().enumerate() {
-                if k != r {
-                    sum += dk;
-                }
-            }
-            (sums[0], observed[0]) = (sum, true);
+        // Removed: the `NEED` closest of the others, ascending.
+        let mut sum = 0.0f32;
+        for k in 0..=NEED {
+            sum += if k == r { 0.0 } else { d[k] };
         }
-        if variants > 1 {
-            // With copies: the closest up to the rover itself, then copies at its distance,
-            // then the next ones (equal distances are equal values, so which of them comes
-            // first does not change a bit).
-            let mut with_copies = 0.0f32;
-            for &dk in &d[..=r] {
-                with_copies += dk;
+        (sums[0], observed[0]) = (sum, count > NEED);
+        // With `n` copies: the closest up to the rover itself, then `min(n, room)` copies at
+        // its distance, then the next ones (equal distances are equal values, so which of
+        // them comes first does not change a bit).
+        let room = NEED - 1 - r;
+        for n in 1..variants {
+            let copies = n.min(room);
+            let mut sum = 0.0f32;
+            for m in 0..NEED {
+                let at = if m <= r {
+                    m
+                } else if m <= r + copies {
+                    r
+                } else {
+                    m - copies
+                };
+                sum += d[at.min(NEED)];
             }
-            let room = need - (r + 1);
-            for n in 1..variants {
-                if n <= room {
-                    with_copies += d[r];
-                }
-                if count + n >= need {
-                    let mut sum = with_copies;
-                    for &dk in &d[r + 1..need - n.min(room)] {
-                        sum += dk;
-                    }
-                    (sums[n], observed[n]) = (sum, true);
-                }
-            }
+            (sums[n], observed[n]) = (sum, count + n >= NEED);
         }
         let mean = params.distance_aggregation == DistanceAggregation::Mean;
         let total = self.total_required;
