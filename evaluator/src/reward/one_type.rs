@@ -230,6 +230,8 @@ impl OneType {
     /// `1..variants` copies of it added (`out[n]`): exactly the general path's values. Slots
     /// from `variants` on are left meaningless.
     #[inline]
+    // A constant index range unrolls; an iterator over the slice measured more instructions.
+    #[allow(clippy::needless_range_loop)]
     fn variants<const NEED: usize>(
         &self,
         sight: Sight,
