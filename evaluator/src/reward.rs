@@ -624,7 +624,8 @@ fn aggregate_replaced(
 #[inline]
 fn aggregate_time(aggregation: TimeAggregation, values: impl Iterator<Item = f32>) -> f32 {
     match aggregation {
-        TimeAggregation::Max => values.fold(0.0f32, f32::max),
+        // A comparison, not `f32::max` (whose NaN handling costs): values are never NaN.
+        TimeAggregation::Max => values.fold(0.0f32, |m, v| if v > m { v } else { m }),
         TimeAggregation::Final | TimeAggregation::Sum => values.sum(),
     }
 }

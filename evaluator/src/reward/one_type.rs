@@ -142,11 +142,14 @@ impl OneType {
         let (need, stride) = (NEED, NEED + 1);
         self.total_required = params.total_required() as f32;
         self.n_states = n_states;
-        self.blocks.clear();
-        self.distance.clear();
-        self.rover.clear();
+        // Sized for every block once (a no-op from the second team on): blocks are written by
+        // index, with no capacity checks per block.
+        let max_blocks = pois.len() * n_states;
+        self.blocks.resize(max_blocks, Block::default());
+        self.distance.resize(max_blocks * stride, 0.0);
+        self.rover.resize(max_blocks * stride, 0);
         self.base_obs.clear();
-        self.base_obs.resize(pois.len() * n_states, 0.0);
+        self.base_obs.resize(max_blocks, 0.0);
         self.observes.clear();
         self.observes.resize(n_rovers, false);
         // Sightings per rover, counted first (cursor), then placed.
@@ -155,13 +158,17 @@ impl OneType {
         // Each block's closest observers in fixed-size locals, then stored once: a plain loop
         // over the observations (`chunk_by` and per-block `resize` cost more than the work).
         let min_distance = params.min_distance;
+        // (POI, state) as one key: one compare per observation.
+        let key = |o: &Observed| (u64::from(o.poi) << 32) | u64::from(o.state);
+        let mut n_blocks = 0;
         let mut k = 0;
         while k < observed.len() {
-            let (p, si) = (observed[k].poi, observed[k].state);
+            let block_key = key(&observed[k]);
+            let (p, si) = (observed[k].poi as usize, observed[k].state as usize);
             let mut top_distance = [f32::INFINITY; MAX_REQUIREMENT + 1];
             let mut top_rover = [u32::MAX; MAX_REQUIREMENT + 1];
             let mut count = 0usize;
-            while k < observed.len() && observed[k].poi == p && observed[k].state == si {
+            while k < observed.len() && key(&observed[k]) == block_key {
                 let seen = observed[k];
                 // (Not `f32::max`: its NaN handling cost 14 instructions; distances are never NaN.)
                 let distance = if seen.distance < min_distance { min_distance } else { seen.distance };
@@ -183,7 +190,6 @@ impl OneType {
                 count += 1;
                 k += 1;
             }
-            let (p, si) = (p as usize, si as usize);
             if count >= need {
                 let sum = top_distance[..need].iter().fold(0.0f32, |s, &d| s + d);
                 self.base_obs[p * n_states + si] = block_value(params, self.total_required, pois.value[p], sum);
@@ -191,9 +197,11 @@ impl OneType {
             for &j in &top_rover[..count.min(need)] {
                 self.cursor[j as usize] += 1;
             }
-            self.distance.extend_from_slice(&top_distance[..stride]);
-            self.rover.extend_from_slice(&top_rover[..stride]);
-            self.blocks.push(Block { poi: p as u32, state: si as u32, count: count as u32 });
+            let at = n_blocks * stride;
+            self.distance[at..at + stride].copy_from_slice(&top_distance[..stride]);
+            self.rover[at..at + stride].copy_from_slice(&top_rover[..stride]);
+            self.blocks[n_blocks] = Block { poi: p as u32, state: si as u32, count: count as u32 };
+            n_blocks += 1;
         }
         self.offsets.clear();
         self.offsets.push(0);
@@ -206,7 +214,7 @@ impl OneType {
         }
         self.sights.clear();
         self.sights.resize(total as usize, Sight::default());
-        for (b, block) in self.blocks.iter().enumerate() {
+        for (b, block) in self.blocks[..n_blocks].iter().enumerate() {
             let rovers = &self.rover[b * stride..b * stride + (block.count as usize).min(need)];
             for (rank, &j) in rovers.iter().enumerate() {
                 let at = &mut self.cursor[j as usize];
@@ -324,17 +332,18 @@ impl OneType {
                     touches_best |= state_of(&s) == self.base_best[p] as usize;
                 }
                 let untouched = if touches_best {
-                    // The real maximum over the states the run leaves alone.
-                    let mut next = 0;
-                    let mut m = 0.0f32;
-                    for (si, &b) in base.iter().enumerate() {
-                        if next < run.len() && state_of(&run[next]) == si {
-                            next += 1;
-                        } else {
-                            m = m.max(b);
-                        }
+                    // The real maximum over the states the run leaves alone: the gaps between
+                    // its states (ascending), each a plain fold the compiler vectorises.
+                    // (Comparisons, not `f32::max`: no NaN comes up, and its NaN handling cost
+                    // 14 instructions a state.)
+                    let gap = |m: f32, values: &[f32]| values.iter().fold(m, |m, &b| if b > m { b } else { m });
+                    let (mut m, mut from) = (0.0f32, 0);
+                    for seen in run {
+                        let state = state_of(seen);
+                        m = gap(m, &base[from..state]);
+                        from = state + 1;
                     }
-                    m
+                    gap(m, &base[from..])
                 } else {
                     self.base_poi[p]
                 };
