@@ -55,6 +55,27 @@ fn case() -> impl Strategy<Value = Case> {
     )
 }
 
+/// The engine's default paths (the one-type path where it applies) and its general path
+/// give the same bits for `kinds`, G computations included.
+fn assert_paths_agree(case: &Case, kinds: &[RewardKind]) -> Result<(), TestCaseError> {
+    for &kind in kinds {
+        let ((g1, one), (g2, general)) = (case.fast(kind), case.general(kind));
+        prop_assert_eq!(g1.to_bits(), g2.to_bits());
+        for (i, (a, b)) in one.iter().zip(&general).enumerate() {
+            prop_assert_eq!(
+                (a.d.to_bits(), a.dpp.to_bits(), a.c, a.g_calls, a.g_computed),
+                (b.d.to_bits(), b.dpp.to_bits(), b.c, b.g_calls, b.g_computed),
+                "rover {}, {:?}: one-type {:?}, general {:?}",
+                i,
+                kind,
+                a,
+                b
+            );
+        }
+    }
+    Ok(())
+}
+
 fn assert_matches_reference(case: &Case) -> Result<(), TestCaseError> {
     let (g, fast) = case.fast(RewardKind::Dpp);
     let reference = case.reference();
@@ -75,21 +96,7 @@ fn assert_matches_reference(case: &Case) -> Result<(), TestCaseError> {
         prop_assert_eq!(f.g_calls, f.c + 3);
     }
     // The one-type path and the general path give the same bits, G computations included.
-    for kind in [RewardKind::D, RewardKind::Dpp] {
-        let ((g1, one), (g2, general)) = (case.fast(kind), case.general(kind));
-        prop_assert_eq!(g1.to_bits(), g2.to_bits());
-        for (i, (a, b)) in one.iter().zip(&general).enumerate() {
-            prop_assert_eq!(
-                (a.d.to_bits(), a.dpp.to_bits(), a.c, a.g_calls, a.g_computed),
-                (b.d.to_bits(), b.dpp.to_bits(), b.c, b.g_calls, b.g_computed),
-                "rover {}, {:?}: one-type {:?}, general {:?}",
-                i,
-                kind,
-                a,
-                b
-            );
-        }
-    }
+    assert_paths_agree(case, &[RewardKind::D, RewardKind::Dpp])?;
     // Asking for less gives the same numbers for what was asked.
     let (_, only_d) = case.fast(RewardKind::D);
     let (_, only_g) = case.fast(RewardKind::G);
@@ -142,17 +149,7 @@ proptest! {
     /// bits for every requirement it takes.
     #[test]
     fn one_type_path_equals_general_path_for_every_requirement(case in crowded_one_type_case()) {
-        for kind in RewardKind::ALL {
-            let ((g1, one), (g2, general)) = (case.fast(kind), case.general(kind));
-            prop_assert_eq!(g1.to_bits(), g2.to_bits());
-            for (i, (a, b)) in one.iter().zip(&general).enumerate() {
-                prop_assert_eq!(
-                    (a.d.to_bits(), a.dpp.to_bits(), a.c, a.g_calls, a.g_computed),
-                    (b.d.to_bits(), b.dpp.to_bits(), b.c, b.g_calls, b.g_computed),
-                    "rover {}, {:?}: one-type {:?}, general {:?}", i, kind, a, b
-                );
-            }
-        }
+        assert_paths_agree(&case, &RewardKind::ALL)?;
     }
 }
 
