@@ -76,6 +76,14 @@ pub struct TransportStats {
     pub receive_ns: u64,
 }
 
+/// Where a batch's teams come from.
+enum Teams<'a, 'f> {
+    /// Copied from the caller's weights (all teams of the batch, team-major).
+    Copy(&'a [f32]),
+    /// Written by the caller's closure, straight into the sample.
+    Fill(&'a mut Fill<'f>),
+}
+
 #[derive(Debug)]
 enum Pending {
     /// Sent to `target`; `waiter` is the trial thread to wake when it is answered.
@@ -97,6 +105,8 @@ struct State {
     children: Vec<(Child, Option<usize>)>,
     shutting_down: bool,
     dispatcher_error: Option<String>,
+    /// Result buffers the trials have copied out, for the dispatcher to reuse.
+    spare_results: Vec<Vec<AgentOutcome>>,
 }
 
 struct Shared {
@@ -442,7 +452,10 @@ fn dispatch(
                     if let Some(Pending::Waiting { target, waiter }) = state.pending.get(&h.batch_id) {
                         let (target, waiter) = (*target, waiter.clone());
                         let done = if kind == ResultKind::Outcomes {
-                            Pending::Done(sample.payload().to_vec())
+                            let mut outcomes = state.spare_results.pop().unwrap_or_default();
+                            outcomes.clear();
+                            outcomes.extend_from_slice(sample.payload());
+                            Pending::Done(outcomes)
                         } else {
                             Pending::Failed(WireError::from_code(h.error))
                         };
@@ -580,10 +593,10 @@ impl PoolSession {
         Ok(())
     }
 
-    /// Sends one part, written by `fill`, and returns its batch id.
+    /// Sends one part, written from `source`, and returns its batch id.
     fn submit(
         &self,
-        fill: &mut Fill<'_>,
+        source: &mut Teams<'_, '_>,
         failed: &[bool],
         kind: RewardKind,
         team_start: usize,
@@ -625,9 +638,8 @@ impl PoolSession {
         }
         let n = self.domain.n_rovers();
         let team_len = n * self.domain.n_weights();
-        let sample =
+        let mut sample =
             shared.batches.loan_slice_uninit(teams * team_len + n).map_err(|e| anyhow!("loan batch sample: {e:?}"))?;
-        let mut sample = sample.write_from_fn(|_| 0.0);
         *sample.user_header_mut() = BatchHeader {
             magic: MAGIC,
             version: VERSION,
@@ -642,46 +654,48 @@ impl PoolSession {
             reward_kind: kind.code(),
             reserved: 0,
         };
+        let flag = |f: bool| if f { 1.0 } else { 0.0 };
         // The teams are written straight into the loaned shared-memory sample.
-        let (teams_part, flags) = sample.payload_mut().split_at_mut(teams * team_len);
-        fill(team_start, teams_part);
-        for (flag, &f) in flags.iter_mut().zip(failed) {
-            *flag = if f { 1.0 } else { 0.0 };
-        }
+        let sample = match source {
+            Teams::Copy(weights) => {
+                // One pass: copied into the uninitialised sample, not zeroed first.
+                let src = &weights[team_start * team_len..(team_start + teams) * team_len];
+                let (dst, flags) = sample.payload_mut().split_at_mut(teams * team_len);
+                assert!(dst.len() == src.len() && flags.len() == failed.len(), "batch shape checked by the caller");
+                for (d, &w) in dst.iter_mut().zip(src) {
+                    d.write(w);
+                }
+                for (d, &f) in flags.iter_mut().zip(failed) {
+                    d.write(flag(f));
+                }
+                // SAFETY: the two loops wrote every element of the payload (`dst` and `flags`
+                // are all of it, and their lengths are those of `src` and `failed`, asserted).
+                unsafe { sample.assume_init() }
+            }
+            Teams::Fill(fill) => {
+                // `fill` writes through `&mut [f32]`, so the memory is initialised first.
+                let mut sample = sample.write_from_fn(|_| 0.0);
+                let (dst, flags) = sample.payload_mut().split_at_mut(teams * team_len);
+                fill(team_start, dst);
+                for (d, &f) in flags.iter_mut().zip(failed) {
+                    *d = flag(f);
+                }
+                sample
+            }
+        };
         sample.send().map_err(|e| anyhow!("send batch: {e:?}"))?;
         let _ = shared.wake.notify();
         shared.send_ns.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
         shared.sent.fetch_add(1, Ordering::Relaxed);
         Ok(id)
     }
-}
 
-impl Session for PoolSession {
-    fn evaluate(
-        &mut self,
-        weights: &[f32],
-        failed: &[bool],
-        kind: RewardKind,
-        out: &mut [AgentOutcome],
-    ) -> anyhow::Result<()> {
-        let team_len = self.team_len();
-        if !weights.len().is_multiple_of(team_len) {
-            bail!("batch shape does not match the domain");
-        }
-        if let Some(k) = stepstone_evaluator::first_non_finite(weights) {
-            bail!("weights: number {k} is not finite");
-        }
-        let teams = weights.len() / team_len;
-        let mut copy = |first: usize, dst: &mut [f32]| {
-            dst.copy_from_slice(&weights[first * team_len..first * team_len + dst.len()])
-        };
-        self.evaluate_with(teams, &mut copy, failed, kind, out)
-    }
-
-    fn evaluate_with(
+    /// [`Session::evaluate_with`] from either source of teams: split into parts no bigger
+    /// than a sample, sent, collected; lost parts are sent again.
+    fn evaluate_from(
         &mut self,
         teams: usize,
-        fill: &mut Fill<'_>,
+        source: &mut Teams<'_, '_>,
         failed: &[bool],
         kind: RewardKind,
         out: &mut [AgentOutcome],
@@ -697,7 +711,7 @@ impl Session for PoolSession {
         let parts: Vec<(usize, usize)> = (0..teams).step_by(per_part).map(|s| (s, per_part.min(teams - s))).collect();
         let mut ids: Vec<u64> = Vec::with_capacity(parts.len());
         for &(start, count) in &parts {
-            ids.push(self.submit(fill, failed, kind, start, count)?);
+            ids.push(self.submit(source, failed, kind, start, count)?);
         }
         let mut remaining = parts.len();
         let mut done = vec![false; parts.len()];
@@ -723,6 +737,9 @@ impl Session for PoolSession {
                                     );
                                 }
                                 out[first * n..(first + count) * n].copy_from_slice(&outcomes);
+                                // Back to the dispatcher for a later result: no allocation
+                                // per batch.
+                                state.spare_results.push(outcomes);
                             }
                             shared.receive_ns.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
                             done[k] = true;
@@ -760,10 +777,41 @@ impl Session for PoolSession {
             }
             for k in resend {
                 let (start, count) = parts[k];
-                ids[k] = self.submit(fill, failed, kind, start, count)?;
+                ids[k] = self.submit(source, failed, kind, start, count)?;
             }
         }
         Ok(())
+    }
+}
+
+impl Session for PoolSession {
+    fn evaluate(
+        &mut self,
+        weights: &[f32],
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        let team_len = self.team_len();
+        if !weights.len().is_multiple_of(team_len) {
+            bail!("batch shape does not match the domain");
+        }
+        if let Some(k) = stepstone_evaluator::first_non_finite(weights) {
+            bail!("weights: number {k} is not finite");
+        }
+        let teams = weights.len() / team_len;
+        self.evaluate_from(teams, &mut Teams::Copy(weights), failed, kind, out)
+    }
+
+    fn evaluate_with(
+        &mut self,
+        teams: usize,
+        fill: &mut Fill<'_>,
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        self.evaluate_from(teams, &mut Teams::Fill(fill), failed, kind, out)
     }
 
     fn team_len(&self) -> usize {
