@@ -361,3 +361,41 @@ fn an_evaluator_started_by_hand_attaches_to_a_running_learner() {
     wait_for("the hand-started evaluator to exit", Duration::from_secs(5), || matches!(hand.try_wait(), Ok(Some(_))));
     assert!(files_of(&service).is_empty(), "{:?}", files_of(&service));
 }
+
+#[test]
+fn batches_split_into_several_samples_equal_in_process_on_both_write_paths() {
+    use stepstone::eval::{Backend, InProcess};
+    use stepstone_evaluator::Kernel;
+    use stepstone_shared::RewardKind;
+    // Parts of at most 48 teams (sample size), so 100 teams go as 48 + 48 + 4, over two
+    // evaluator processes; some rovers failed, so the flags travel too.
+    let domain = Domain::from_toml("coupling = 3").unwrap();
+    let team_len = domain.n_rovers() * domain.n_weights();
+    let mut options = PoolOptions::new(2);
+    options.executable = Some(evaluator_exe());
+    options.kernel = Kernel::Portable;
+    options.sizing = Sizing { max_batch_floats: 48 * team_len + domain.n_rovers(), ..DEFAULT_SIZING };
+    let pool = ProcessPool::start(options).unwrap();
+    pool.wait_for_evaluators(2, Duration::from_secs(20)).unwrap();
+    let teams = 100;
+    let weights: Vec<f32> = (0..teams * team_len).map(|k| ((k * 7919 % 1013) as f32 / 250.0) - 2.0).collect();
+    let mut failed = vec![false; domain.n_rovers()];
+    failed[3] = true;
+    let local_backend = InProcess { parallel_teams: false, kernel: Kernel::Portable };
+    let mut local = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+    local_backend.open(&domain, 9).unwrap().evaluate(&weights, &failed, RewardKind::Dpp, &mut local).unwrap();
+    let mut session = pool.open(&domain, 9).unwrap();
+    // Copied from the caller's weights.
+    let mut copied = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+    session.evaluate(&weights, &failed, RewardKind::Dpp, &mut copied).unwrap();
+    assert_eq!(copied, local);
+    // Written by a closure, as mutation writes offspring.
+    let mut filled = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+    let mut fill = |first: usize, dst: &mut [f32]| dst.copy_from_slice(&weights[first * team_len..][..dst.len()]);
+    session.evaluate_with(teams, &mut fill, &failed, RewardKind::Dpp, &mut filled).unwrap();
+    assert_eq!(filled, local);
+    // The failure flags travel with the batch: without them the same teams score otherwise.
+    let mut unfailed = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+    session.evaluate(&weights, &vec![false; domain.n_rovers()], RewardKind::Dpp, &mut unfailed).unwrap();
+    assert_ne!(unfailed, copied);
+}
