@@ -1,6 +1,7 @@
 //! The one-type (homogeneous) path of the reward engine: G, D and every D++ counterfactual of
 //! a rover from the observations, with the same sums in the same order as the general path
-//! (so the same bits; the property tests compare the two).
+//! (where the general path skips a term, this one adds `+0.0`, which leaves a non-negative
+//! sum's bits alone), so the same bits; the property tests compare the two.
 //!
 //! Per observed (POI, state) block it keeps the closest `req + 1` observers, ascending. A
 //! rover's counterfactuals change a block only where the rover is one of the `req` closest:
