@@ -5,6 +5,7 @@ use std::hint::black_box;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use stepstone_evaluator::kernel::{Kernel, LANES, LaneRollout};
+use stepstone_evaluator::reward::{counted_states, observe};
 use stepstone_evaluator::rollout::{Rollout, TeamState, forward, sense};
 use stepstone_evaluator::{Batch, Evaluator, PoiView, RewardEngine, Trajectory, World};
 use stepstone_shared::rng::{Stream, stream_rng};
@@ -68,11 +69,35 @@ fn rewards(c: &mut Criterion) {
         let world = e.world().clone();
         let pois = PoiView { x: &world.poi_x, y: &world.poi_y, value: &world.poi_value };
         let mut engine = RewardEngine::new();
+        // From the trajectory: the scalar observation pass (every POI-rover distance of every
+        // counted state) and the engine.
         let mut g = c.benchmark_group(format!("reward/{name}"));
         g.throughput(Throughput::Elements(1));
         for kind in RewardKind::ALL {
             g.bench_function(kind.name(), |b| {
                 b.iter(|| engine.score(pois, black_box(&traj), &world.rover_types, &d.reward, kind, &mut out))
+            });
+        }
+        g.finish();
+        // From the observations, as the lane kernel hands them over: the engine alone.
+        let mut observed = Vec::new();
+        observe(pois, &traj, &d.reward, &mut observed);
+        let n_counted = counted_states(&d.reward, traj.n_states).len();
+        let mut g = c.benchmark_group(format!("reward/{name}/observed"));
+        g.throughput(Throughput::Elements(1));
+        for kind in RewardKind::ALL {
+            g.bench_function(kind.name(), |b| {
+                b.iter(|| {
+                    engine.score_observed(
+                        pois,
+                        n_counted,
+                        black_box(&observed),
+                        &world.rover_types,
+                        &d.reward,
+                        kind,
+                        &mut out,
+                    )
+                })
             });
         }
         g.finish();
