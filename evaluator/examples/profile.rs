@@ -1,6 +1,6 @@
 //! A fixed amount of work for instruction-count profiling: `batches` batches of 30 random
-//! teams of the standard setting (12 rovers, 10 POIs, coupling 3), one reward kind, one
-//! kernel. Counts, unlike times, repeat on a noisy machine:
+//! teams of the standard setting (12 rovers, 10 POIs, coupling 3; or, with `heterogeneous`,
+//! the fig5.9 setting), one reward kind, one kernel. Counts, unlike times, repeat on a noisy machine:
 //!
 //! ```sh
 //! cargo build --release -p stepstone-evaluator --example profile
@@ -23,7 +23,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         other => return Err(format!("unknown reward kind {other:?} (g, d, dpp)").into()),
     };
     let batches: usize = args.get(2).map_or(Ok(100), |b| b.parse())?;
-    let domain = Domain::from_toml("rovers = [12]\npois = 10\ncoupling = 3")?;
+    // `heterogeneous` as a fourth argument: the fig5.9 setting (9 rovers of 3 types, 15 POIs,
+    // requirements [1, 1, 3]), which takes the reward engine's general path.
+    let text = match args.get(3).map(String::as_str) {
+        None => "rovers = [12]\npois = 10\ncoupling = 3",
+        Some("heterogeneous") => "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 3]",
+        Some(other) => return Err(format!("unknown setting {other:?} (heterogeneous)").into()),
+    };
+    let domain = Domain::from_toml(text)?;
     let mut evaluator = Evaluator::for_seed(&domain, 1).with_kernel(kernel).ok_or("kernel does not run here")?;
     let teams = 30;
     // A cheap deterministic spread of weights in about [-2, 2].

@@ -323,8 +323,20 @@ impl RewardEngine {
         if n_types == 1 {
             return self.observation_one_type(block, value, params, change);
         }
-        let mut sum = 0.0f32;
         let counts = &self.count[block * n_types..(block + 1) * n_types];
+        // Every type's requirement first: most changed blocks miss one (a type with too few
+        // observers), and then no distance sum is needed.
+        for (ty, (&need, &count)) in self.requirements.iter().zip(counts).enumerate() {
+            let available = match change {
+                Change::Remove { ty: removed, .. } if removed == ty => count.saturating_sub(1),
+                Change::None | Change::Remove { .. } => count,
+                Change::Add { copies, .. } => count + copies[ty],
+            };
+            if need > 0 && available < need {
+                return 0.0;
+            }
+        }
+        let mut sum = 0.0f32;
         let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
         let rover_slots = &self.top_rover[block * self.slots..(block + 1) * self.slots];
         for (ty, ((&need, &count), &start)) in self.requirements.iter().zip(counts).zip(&self.slot_start).enumerate() {
