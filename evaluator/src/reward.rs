@@ -346,27 +346,16 @@ impl RewardEngine {
             }
             let stored = count.min(need + 1);
             let distances = &slots[start..start + stored];
-            match change {
+            // (Every type has enough observers: checked above.)
+            sum = match change {
                 Change::Remove { rover, ty: removed_ty } if removed_ty == ty => {
-                    if count <= need {
-                        return 0.0;
-                    }
-                    sum = add_nearest_without(sum, distances, &rover_slots[start..start + stored], rover, need);
+                    add_nearest_without(sum, distances, &rover_slots[start..start + stored], rover, need)
                 }
-                Change::None | Change::Remove { .. } => {
-                    if count < need {
-                        return 0.0;
-                    }
-                    sum = add_nearest(sum, distances, need);
-                }
+                Change::None | Change::Remove { .. } => add_nearest(sum, distances, need),
                 Change::Add { copies, distance } => {
-                    let extra = copies[ty] as usize;
-                    if count + extra < need {
-                        return 0.0;
-                    }
-                    sum = add_nearest_with_copies(sum, distances, need, extra, distance);
+                    add_nearest_with_copies(sum, distances, need, copies[ty] as usize, distance)
                 }
-            }
+            };
         }
         block_value(params, self.total_required, value, sum)
     }
@@ -443,16 +432,7 @@ impl RewardEngine {
             if run.iter().all(|seen| seen.state as usize != best) {
                 return self.base_poi[p];
             }
-            let mut next = 0;
-            let mut m = 0.0f32;
-            for (si, &b) in base.iter().enumerate() {
-                if next < run.len() && run[next].state as usize == si {
-                    next += 1;
-                } else {
-                    m = m.max(b);
-                }
-            }
-            m
+            max_outside(base, run.iter().map(|seen| seen.state as usize))
         })
     }
 
@@ -585,22 +565,35 @@ fn block_value(params: &RewardParams, total_required: f32, value: f32, sum: f32)
 #[inline]
 fn insert_sorted(distances: &mut [f32], rovers: &mut [u32], len: usize, distance: f32, rover: u32) {
     let capacity = distances.len();
-    let mut pos = len;
+    // One pass from the end: shift the farther ones up (the last drops off when full), then
+    // place the new one.
+    let mut pos = len.min(capacity);
     while pos > 0 && distances[pos - 1] > distance {
+        if pos < capacity {
+            distances[pos] = distances[pos - 1];
+            rovers[pos] = rovers[pos - 1];
+        }
         pos -= 1;
     }
-    if pos >= capacity {
-        return;
+    if pos < capacity {
+        distances[pos] = distance;
+        rovers[pos] = rover;
     }
-    let end = len.min(capacity - 1);
-    let mut k = end;
-    while k > pos {
-        distances[k] = distances[k - 1];
-        rovers[k] = rovers[k - 1];
-        k -= 1;
+}
+
+/// The maximum (at least 0) of the values `base` (per counted state) at the states not in
+/// `states` (ascending): the gaps between them, each a plain fold the compiler vectorises.
+/// Comparisons, not `f32::max`: values are never NaN, and its NaN handling cost 14
+/// instructions a value.
+#[inline]
+fn max_outside(base: &[f32], states: impl Iterator<Item = usize>) -> f32 {
+    let gap = |m: f32, values: &[f32]| values.iter().fold(m, |m, &b| if b > m { b } else { m });
+    let (mut m, mut from) = (0.0f32, 0);
+    for state in states {
+        m = gap(m, &base[from..state]);
+        from = state + 1;
     }
-    distances[pos] = distance;
-    rovers[pos] = rover;
+    gap(m, &base[from..])
 }
 
 /// One POI's time aggregate with `len` of its states, `state_at(r)` ascending for

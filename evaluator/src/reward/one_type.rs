@@ -15,7 +15,7 @@
 
 use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardParams, TimeAggregation};
 
-use super::{Observed, PoiView, aggregate_replaced, aggregate_time, block_value};
+use super::{Observed, PoiView, aggregate_replaced, aggregate_time, block_value, insert_sorted, max_outside};
 
 /// The one-type path handles requirements up to this; larger ones take the general path.
 /// D++ then needs at most `MAX_REQUIREMENT - 1` copies of a rover (more score the same).
@@ -84,32 +84,40 @@ impl OneType {
         kind: RewardKind,
         out: &mut [AgentOutcome],
     ) -> f32 {
-        // One copy per requirement: loops over the closest observers then have constant trip
-        // counts (unrolled, no bounds checks).
-        macro_rules! dispatch {
-            ($($need:literal)*) => {
+        // One copy of `build` and `rovers` per requirement: loops over the closest observers
+        // then have constant trip counts (unrolled, no bounds checks).
+        macro_rules! by_need {
+            ($this:ident . $f:ident ( $($arg:expr),* )) => {
                 match params.requirements[0] {
-                    $($need => self.score_with::<$need>(pois, n_counted, observed, n_rovers, params, kind, out),)*
+                    1 => $this.$f::<1>($($arg),*),
+                    2 => $this.$f::<2>($($arg),*),
+                    3 => $this.$f::<3>($($arg),*),
+                    4 => $this.$f::<4>($($arg),*),
+                    5 => $this.$f::<5>($($arg),*),
+                    6 => $this.$f::<6>($($arg),*),
+                    7 => $this.$f::<7>($($arg),*),
+                    8 => $this.$f::<8>($($arg),*),
+                    9 => $this.$f::<9>($($arg),*),
                     _ => unreachable!("OneType::handles checked the requirement"),
                 }
             };
         }
         const _: () = assert!(MAX_REQUIREMENT == 9);
-        dispatch!(1 2 3 4 5 6 7 8 9)
+        let g = by_need!(self.build(pois, n_counted, observed, n_rovers, params));
+        by_need!(self.rovers(g, pois, params, kind, out));
+        g
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn score_with<const NEED: usize>(
+    /// Every rover's outcome, given `G(z) = g` and the blocks [`OneType::build`] made.
+    fn rovers<const NEED: usize>(
         &mut self,
+        g: f32,
         pois: PoiView<'_>,
-        n_counted: usize,
-        observed: &[Observed],
-        n_rovers: usize,
         params: &RewardParams,
         kind: RewardKind,
         out: &mut [AgentOutcome],
-    ) -> f32 {
-        let g = self.build::<NEED>(pois, n_counted, observed, n_rovers, params);
+    ) {
+        let n_rovers = out.len() as u32;
         for (i, agent) in out.iter_mut().enumerate() {
             *agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
             if kind == RewardKind::G || !self.observes[i] {
@@ -117,7 +125,7 @@ impl OneType {
                 // every D++^n = 0, so Algorithm 3 returns D with c_i = 0.
                 continue;
             }
-            let (d, dpp) = self.rover::<NEED>(i, g, pois, params, kind, n_rovers as u32);
+            let (d, dpp) = self.rover::<NEED>(i, g, pois, params, kind, n_rovers);
             agent.d = d;
             agent.g_computed = 2;
             if let Some((dpp, c, computed)) = dpp {
@@ -127,7 +135,6 @@ impl OneType {
                 agent.g_computed += computed;
             }
         }
-        g
     }
 
     /// Builds the blocks and sightings from the observations (by POI, state, rover) and
@@ -173,20 +180,8 @@ impl OneType {
                 let seen = observed[k];
                 // (Not `f32::max`: its NaN handling cost 14 instructions; distances are never NaN.)
                 let distance = if seen.distance < min_distance { min_distance } else { seen.distance };
-                // Stable insertion into the ascending `stride` closest: equal distances keep
-                // their arrival order, the farthest drops off.
-                let mut pos = count.min(stride);
-                while pos > 0 && top_distance[pos - 1] > distance {
-                    if pos < stride {
-                        top_distance[pos] = top_distance[pos - 1];
-                        top_rover[pos] = top_rover[pos - 1];
-                    }
-                    pos -= 1;
-                }
-                if pos < stride {
-                    top_distance[pos] = distance;
-                    top_rover[pos] = seen.rover;
-                }
+                let (distances, rovers) = (&mut top_distance[..stride], &mut top_rover[..stride]);
+                insert_sorted(distances, rovers, count, distance, seen.rover);
                 self.observes[seen.rover as usize] = true;
                 count += 1;
                 k += 1;
@@ -332,22 +327,8 @@ impl OneType {
                     }
                     touches_best |= state_of(&s) == self.base_best[p] as usize;
                 }
-                let untouched = if touches_best {
-                    // The real maximum over the states the run leaves alone: the gaps between
-                    // its states (ascending), each a plain fold the compiler vectorises.
-                    // (Comparisons, not `f32::max`: no NaN comes up, and its NaN handling cost
-                    // 14 instructions a state.)
-                    let gap = |m: f32, values: &[f32]| values.iter().fold(m, |m, &b| if b > m { b } else { m });
-                    let (mut m, mut from) = (0.0f32, 0);
-                    for seen in run {
-                        let state = state_of(seen);
-                        m = gap(m, &base[from..state]);
-                        from = state + 1;
-                    }
-                    gap(m, &base[from..])
-                } else {
-                    self.base_poi[p]
-                };
+                let untouched =
+                    if touches_best { max_outside(base, run.iter().map(state_of)) } else { self.base_poi[p] };
                 for (v, &m) in best[..variants].iter().enumerate() {
                     poi_values[v * n_pois + p] = m.max(untouched);
                 }
