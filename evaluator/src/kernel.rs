@@ -20,7 +20,6 @@ pub use crate::lanemath::LANES;
 #[cfg(target_arch = "x86_64")]
 use crate::lanemath::{Avx2Fast, Avx512Fast, ExactAvx2, ExactAvx512};
 use crate::lanemath::{Exact, LaneMath, Lanes};
-use crate::math::select;
 use crate::reward::{Observed, counted_states, radius_threshold};
 use crate::rollout::{MIN_TURN_STEP, N_INPUTS, N_OUTPUTS};
 use crate::trajectory::Trajectory;
@@ -113,6 +112,8 @@ pub struct LaneRollout {
     inputs: Vec<Lanes>,
     hidden: Vec<Lanes>,
     outputs: Vec<Lanes>,
+    /// One rover's first-layer weights while [`pack_inputs_major`] reorders them.
+    w1_scratch: Vec<Lanes>,
     /// `n x n`: `1 / max(|p_k - p_j|, d_min)` of every rover pair, computed once per pair.
     pair_inv: Vec<Lanes>,
     /// `(T + 1) x n` positions.
@@ -232,6 +233,7 @@ fn run_lanes<M: LaneMath>(
     // Lane l of row (j, w) is team l's weight w of rover j. Lanes past `teams` keep zero
     // weights and are never read back.
     M::transpose(&weights[..teams * n * nw], n * nw, &mut s.weights);
+    pack_inputs_major(&mut s.weights, &mut s.w1_scratch, hidden, nw);
     for j in 0..n {
         let (c, sn) = ((world.start_heading[j] as f64).cos() as f32, (world.start_heading[j] as f64).sin() as f32);
         s.x[j] = [world.start_x[j]; LANES];
@@ -252,6 +254,21 @@ fn run_lanes<M: LaneMath>(
     observe::<M>(s, world, &domain.reward, teams);
 }
 
+/// Reorders each rover's `W1 [H][8]` block to `[8][H]` (input-major) in place, so the
+/// forward pass sums every unit at once along consecutive rows.
+fn pack_inputs_major(weights: &mut [Lanes], scratch: &mut Vec<Lanes>, hidden: usize, nw: usize) {
+    let len = hidden * N_INPUTS;
+    for rover in weights.chunks_exact_mut(nw) {
+        scratch.clear();
+        scratch.extend_from_slice(&rover[..len]);
+        for (k, unit) in scratch.chunks_exact(N_INPUTS).enumerate() {
+            for (i, &w) in unit.iter().enumerate() {
+                rover[i * hidden + k] = w;
+            }
+        }
+    }
+}
+
 /// Finds every (POI, counted state, rover) within the observation radius in every lane:
 /// squared distances and the radius test 16 lanes at a time, square roots only for the few
 /// observers. Each lane's list comes out by POI, then state, then rover, with the distance
@@ -259,63 +276,47 @@ fn run_lanes<M: LaneMath>(
 #[inline(always)]
 fn observe<M: LaneMath>(s: &mut LaneRollout, world: &World, params: &RewardParams, teams: usize) {
     let n = s.n_rovers;
-    s.observed.resize_with(LANES, Vec::new);
-    for list in &mut s.observed {
+    // Disjoint borrows of the fields: the compiler then knows the stores below do not touch
+    // the trajectory (with `s.d2[j] = ..` it reloaded every pointer and bound each time).
+    let LaneRollout { traj_x, traj_y, d2, masks, observed, .. } = s;
+    observed.resize_with(LANES, Vec::new);
+    for list in observed.iter_mut() {
         list.clear();
     }
-    s.d2.resize(n, ZERO);
-    s.masks.resize(n, 0);
+    d2.resize(n, ZERO);
+    masks.resize(n, 0);
+    let (d2, masks) = (&mut d2[..n], &mut masks[..n]);
     let threshold = radius_threshold(params.observation_radius);
     let valid = if teams == LANES { u32::MAX } else { (1u32 << teams) - 1 };
-    let states = counted_states(params, s.traj_x.len() / n.max(1));
-    for p in 0..world.n_pois() {
-        let (px, py) = (world.poi_x[p], world.poi_y[p]);
+    let states = counted_states(params, traj_x.len() / n.max(1));
+    for (p, (&px, &py)) in world.poi_x.iter().zip(&world.poi_y).enumerate() {
         for (si, t) in states.clone().enumerate() {
+            let (xs, ys) = (&traj_x[t * n..(t + 1) * n], &traj_y[t * n..(t + 1) * n]);
             let mut any = 0u32;
-            for j in 0..n {
-                // Into locals first: stores into `s.d2` might alias the trajectory for all the
-                // compiler knows, and that kept this loop scalar.
-                let (xs, ys) = (&s.traj_x[t * n + j], &s.traj_y[t * n + j]);
-                let mut d2 = ZERO;
+            for (((x, y), d2), mask) in xs.iter().zip(ys).zip(d2.iter_mut()).zip(masks.iter_mut()) {
+                // Into a local first: written in place, the lane loop stayed scalar.
+                let mut v = ZERO;
                 for l in 0..LANES {
-                    let (dx, dy) = (xs[l] - px, ys[l] - py);
-                    d2[l] = dx * dx + dy * dy;
+                    let (dx, dy) = (x[l] - px, y[l] - py);
+                    v[l] = dx * dx + dy * dy;
                 }
-                let mask = M::below(d2, threshold);
-                s.d2[j] = d2;
-                s.masks[j] = mask;
-                any |= mask;
+                *d2 = v;
+                *mask = M::below(v, threshold) & valid;
+                any |= *mask;
             }
-            if any & valid == 0 {
+            if any == 0 {
                 continue;
             }
-            for j in 0..n {
-                let mut mask = s.masks[j] & valid;
+            for (j, (d2, &mask)) in d2.iter().zip(masks.iter()).enumerate() {
+                let mut mask = mask;
                 while mask != 0 {
                     let l = mask.trailing_zeros() as usize;
                     mask &= mask - 1;
-                    let distance = s.d2[j][l].sqrt();
-                    s.observed[l].push(Observed { poi: p as u32, state: si as u32, rover: j as u32, distance });
+                    let distance = d2[l].sqrt();
+                    observed[l].push(Observed { poi: p as u32, state: si as u32, rover: j as u32, distance });
                 }
             }
         }
-    }
-}
-
-/// Adds `value` to the quadrant accumulator of `(u, v)`, lane by lane, without branches.
-#[inline(always)]
-fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
-    for l in 0..LANES {
-        let (u, v, val) = (u[l], v[l], value[l]);
-        // Bitwise `&`, not `&&`: no short-circuit branches inside the lane loop.
-        let q1 = (u <= 0.0) & (v > 0.0);
-        let q2 = (u < 0.0) & (v <= 0.0);
-        let q3 = (u >= 0.0) & (v < 0.0);
-        let q0 = !(q1 | q2 | q3);
-        acc[0][l] += select(q0, val, 0.0);
-        acc[1][l] += select(q1, val, 0.0);
-        acc[2][l] += select(q2, val, 0.0);
-        acc[3][l] += select(q3, val, 0.0);
     }
 }
 
@@ -328,10 +329,11 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
     for j in 0..n {
         let (xj, yj) = (s.x[j], s.y[j]);
         for (k, (xk, yk)) in s.x.iter().zip(&s.y).enumerate().skip(j + 1) {
-            let d2: Lanes = std::array::from_fn(|l| {
+            let mut d2 = ZERO;
+            for l in 0..LANES {
                 let (rx, ry) = (xk[l] - xj[l], yk[l] - yj[l]);
-                rx * rx + ry * ry
-            });
+                d2[l] = rx * rx + ry * ry;
+            }
             let inv = M::over_distance(1.0, d2, d_min);
             s.pair_inv[j * n + k] = inv;
             s.pair_inv[k * n + j] = inv;
@@ -349,7 +351,7 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
                 u[l] = rx * cj[l] + ry * sj[l];
                 v[l] = ry * cj[l] - rx * sj[l];
             }
-            add_quadrant(&mut poi_acc, &u, &v, &M::over_distance(pv, d2, d_min));
+            M::add_quadrant(&mut poi_acc, &u, &v, &M::over_distance(pv, d2, d_min));
         }
         let pair_row = &s.pair_inv[j * n..(j + 1) * n];
         for (k, ((xk, yk), inv)) in s.x.iter().zip(&s.y).zip(pair_row).enumerate() {
@@ -361,7 +363,7 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
                 u[l] = rx * cj[l] + ry * sj[l];
                 v[l] = ry * cj[l] - rx * sj[l];
             }
-            add_quadrant(&mut rover_acc, &u, &v, inv);
+            M::add_quadrant(&mut rover_acc, &u, &v, inv);
         }
         inputs[..4].copy_from_slice(&poi_acc);
         inputs[4..].copy_from_slice(&rover_acc);
@@ -370,27 +372,47 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
 
 #[inline(always)]
 fn forward<M: LaneMath>(s: &mut LaneRollout, hidden: usize, nw: usize) {
+    // The standard policy's 9 units as a constant: the units' sums then live in registers.
+    match hidden {
+        9 => forward_units::<M, 9>(s, hidden, nw),
+        _ => forward_units::<M, 0>(s, hidden, nw),
+    }
+}
+
+/// The policy forward of every rover. `H > 0` is the number of units, known at compile
+/// time; `H = 0` takes it from `hidden` and keeps the sums in `s.hidden`.
+#[inline(always)]
+fn forward_units<M: LaneMath, const H: usize>(s: &mut LaneRollout, hidden: usize, nw: usize) {
     let n = s.n_rovers;
     let rovers =
         s.weights.chunks_exact(nw).zip(s.inputs.chunks_exact(N_INPUTS)).zip(s.outputs.chunks_exact_mut(N_OUTPUTS));
+    let mut fixed = [ZERO; H];
     for ((w, inputs), outputs) in rovers.take(n) {
         let (w1, rest) = w.split_at(hidden * N_INPUTS);
         let (b1, rest) = rest.split_at(hidden);
         let (w2, b2) = rest.split_at(N_OUTPUTS * hidden);
-        for ((h, w1k), &b1k) in s.hidden.iter_mut().zip(w1.chunks_exact(N_INPUTS)).zip(b1) {
-            let mut acc = ZERO;
-            for (&w, &x) in w1k.iter().zip(inputs) {
-                acc = M::mul_add(acc, w, x);
+        // Inputs outer, units inner: the units' sums are independent chains the CPU overlaps
+        // (unit after unit, each term waited on the one before). Each sum still adds its terms
+        // in input order from zero, so the bits are the scalar rollout's. `w1` is input-major
+        // here (see `pack_inputs_major`): row `i` holds every unit's weight of input `i`.
+        let h: &mut [Lanes] = if H > 0 { &mut fixed } else { &mut s.hidden[..hidden] };
+        h.fill(ZERO);
+        for (&x, w1i) in inputs.iter().zip(w1.chunks_exact(hidden)) {
+            for (acc, &w) in h.iter_mut().zip(w1i) {
+                *acc = M::mul_add(*acc, w, x);
             }
-            *h = M::sigmoid(M::add(acc, b1k));
         }
-        for ((out, w2m), &b2m) in outputs.iter_mut().zip(w2.chunks_exact(hidden)).zip(b2) {
-            let mut acc = ZERO;
-            for (&w, &h) in w2m.iter().zip(&s.hidden) {
-                acc = M::mul_add(acc, w, h);
-            }
-            *out = M::sigmoid(M::add(acc, b2m));
+        for (acc, &b1k) in h.iter_mut().zip(b1) {
+            *acc = M::sigmoid(M::add(*acc, b1k));
         }
+        let (w2a, w2b) = w2.split_at(hidden);
+        let (mut a, mut b) = (ZERO, ZERO);
+        for ((&wa, &wb), &hk) in w2a.iter().zip(w2b).zip(h.iter()) {
+            a = M::mul_add(a, wa, hk);
+            b = M::mul_add(b, wb, hk);
+        }
+        outputs[0] = M::sigmoid(M::add(a, b2[0]));
+        outputs[1] = M::sigmoid(M::add(b, b2[1]));
     }
 }
 

@@ -24,20 +24,31 @@ pub type Lanes = [f32; LANES];
 pub trait LaneMath {
     /// `value / max(sqrt(d2), d_min)`.
     #[inline(always)]
-    fn over_distance(value: f32, d2: Lanes, d_min: f32) -> Lanes {
-        std::array::from_fn(|l| value / d2[l].sqrt().max(d_min))
+    fn over_distance(value: f32, mut d2: Lanes, d_min: f32) -> Lanes {
+        // Plain loops, not `std::array::from_fn`, here and below: closures are not inlined by
+        // force, and one compiled apart loses the kernel's target features.
+        for l in 0..LANES {
+            d2[l] = value / d2[l].sqrt().max(d_min);
+        }
+        d2
     }
 
     /// `acc + w * x`.
     #[inline(always)]
-    fn mul_add(acc: Lanes, w: Lanes, x: Lanes) -> Lanes {
-        std::array::from_fn(|l| acc[l] + w[l] * x[l])
+    fn mul_add(mut acc: Lanes, w: Lanes, x: Lanes) -> Lanes {
+        for l in 0..LANES {
+            acc[l] += w[l] * x[l];
+        }
+        acc
     }
 
     /// `a + b`.
     #[inline(always)]
-    fn add(a: Lanes, b: Lanes) -> Lanes {
-        std::array::from_fn(|l| a[l] + b[l])
+    fn add(mut a: Lanes, b: Lanes) -> Lanes {
+        for l in 0..LANES {
+            a[l] += b[l];
+        }
+        a
     }
 
     /// `1 / (1 + exp(-v))`.
@@ -63,8 +74,30 @@ pub trait LaneMath {
     /// Bit `l` set where `v[l] < threshold`.
     #[inline(always)]
     fn below(v: Lanes, threshold: f32) -> u32 {
-        let bits: [u32; LANES] = std::array::from_fn(|l| if v[l] < threshold { 1 << l } else { 0 });
-        bits.iter().fold(0, |a, b| a | b)
+        let mut bits = 0;
+        for l in 0..LANES {
+            bits |= u32::from(v[l] < threshold) << l;
+        }
+        bits
+    }
+
+    /// Adds `value` to the quadrant accumulator of `(u, v)` (`u` along the heading, `v` to
+    /// its left), lane by lane, without branches: quadrant 1 where `u <= 0 < v`, 2 where
+    /// `u < 0, v <= 0`, 3 where `u >= 0 > v`, 0 elsewhere.
+    #[inline(always)]
+    fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
+        for l in 0..LANES {
+            let (u, v, val) = (u[l], v[l], value[l]);
+            // Bitwise `&`, not `&&`: no short-circuit branches inside the lane loop.
+            let q1 = (u <= 0.0) & (v > 0.0);
+            let q2 = (u < 0.0) & (v <= 0.0);
+            let q3 = (u >= 0.0) & (v < 0.0);
+            let q0 = !(q1 | q2 | q3);
+            acc[0][l] += select(q0, val, 0.0);
+            acc[1][l] += select(q1, val, 0.0);
+            acc[2][l] += select(q2, val, 0.0);
+            acc[3][l] += select(q3, val, 0.0);
+        }
     }
 
     /// `out[r][l] = rows[l * row_len + r]` for the first `rows.len() / row_len` teams `l`,
@@ -99,6 +132,38 @@ pub struct ExactAvx2;
 #[cfg(target_arch = "x86_64")]
 impl LaneMath for ExactAvx2 {
     #[inline(always)]
+    fn below(v: Lanes, threshold: f32) -> u32 {
+        // SAFETY: only inlined into kernels compiled with AVX2 (see the module doc).
+        unsafe { avx2::below(v, threshold) }
+    }
+
+    // `mul_add` and `add` as intrinsics (a separate multiply and add, correctly rounded: the
+    // same bits): written as lane loops, a loop around them (the forward pass's units) was
+    // vectorised across its iterations instead, with gathers.
+    #[inline(always)]
+    fn mul_add(acc: Lanes, w: Lanes, x: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: only inlined into kernels compiled with AVX2 (see the module doc).
+        unsafe {
+            let (acc, w, x) = (avx2::load(acc), avx2::load(w), avx2::load(x));
+            avx2::store([
+                _mm256_add_ps(acc[0], _mm256_mul_ps(w[0], x[0])),
+                _mm256_add_ps(acc[1], _mm256_mul_ps(w[1], x[1])),
+            ])
+        }
+    }
+
+    #[inline(always)]
+    fn add(a: Lanes, b: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (a, b) = (avx2::load(a), avx2::load(b));
+            avx2::store([_mm256_add_ps(a[0], b[0]), _mm256_add_ps(a[1], b[1])])
+        }
+    }
+
+    #[inline(always)]
     fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
         // SAFETY: only inlined into kernels compiled with AVX2 (see the module doc).
         unsafe { avx2::transpose(rows, row_len, out) }
@@ -111,6 +176,27 @@ pub struct ExactAvx512;
 
 #[cfg(target_arch = "x86_64")]
 impl LaneMath for ExactAvx512 {
+    // As in [`ExactAvx2`].
+    #[inline(always)]
+    fn mul_add(acc: Lanes, w: Lanes, x: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: only inlined into kernels compiled with AVX-512F (see the module doc).
+        unsafe { avx512::store(_mm512_add_ps(avx512::load(acc), _mm512_mul_ps(avx512::load(w), avx512::load(x)))) }
+    }
+
+    #[inline(always)]
+    fn add(a: Lanes, b: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe { avx512::store(_mm512_add_ps(avx512::load(a), avx512::load(b))) }
+    }
+
+    #[inline(always)]
+    fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
+        // SAFETY: only inlined into kernels compiled with AVX-512F (see the module doc).
+        unsafe { avx512::add_quadrant(acc, u, v, value) }
+    }
+
     #[inline(always)]
     fn below(v: Lanes, threshold: f32) -> u32 {
         // SAFETY: only inlined into kernels compiled with AVX-512F (see the module doc).
@@ -164,22 +250,44 @@ mod avx512 {
         unsafe { _mm512_cmp_ps_mask::<_CMP_LT_OQ>(load(v), _mm512_set1_ps(threshold)) as u32 }
     }
 
+    /// [`super::LaneMath::add_quadrant`] with mask registers: each quadrant is two compares
+    /// (the second under the first's mask) and one masked add. Where a lane's quadrant differs,
+    /// its accumulator is left as it is, which is what adding `+0.0` to a sum of positive
+    /// values does: the same bits as the default.
+    #[inline(always)]
+    pub(super) unsafe fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
+        // SAFETY: loads and stores of whole lane arrays; the caller runs with AVX-512F.
+        unsafe {
+            let (u, v, value, zero) = (load(*u), load(*v), load(*value), _mm512_setzero_ps());
+            let q1 = _mm512_mask_cmp_ps_mask::<_CMP_GT_OQ>(_mm512_cmp_ps_mask::<_CMP_LE_OQ>(u, zero), v, zero);
+            let q2 = _mm512_mask_cmp_ps_mask::<_CMP_LE_OQ>(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(u, zero), v, zero);
+            let q3 = _mm512_mask_cmp_ps_mask::<_CMP_LT_OQ>(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(u, zero), v, zero);
+            let q0 = !(q1 | q2 | q3);
+            for (a, q) in acc.iter_mut().zip([q0, q1, q2, q3]) {
+                let sum = load(*a);
+                *a = store(_mm512_mask_add_ps(sum, q, sum, value));
+            }
+        }
+    }
+
     /// [`super::LaneMath::transpose`]: 16 x 16 blocks in registers (four shuffle stages),
     /// the rest one float at a time.
     #[inline(always)]
     pub(super) unsafe fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
-        if rows.len() != 16 * row_len {
+        let teams = rows.len() / row_len.max(1);
+        if teams > 16 || rows.len() != teams * row_len {
             return super::transpose_scalar(rows, row_len, out, 0);
         }
         let blocks = out.len().min(row_len) / 16;
         for b in 0..blocks {
-            // SAFETY: lane l reads rows[l * row_len + 16 b .. + 16], inside `rows` since
-            // 16 b + 16 <= row_len; the caller runs with AVX-512F.
+            // SAFETY: lane l < teams reads rows[l * row_len + 16 b .. + 16], inside `rows`
+            // since 16 b + 16 <= row_len; the caller runs with AVX-512F.
             unsafe {
                 // Plain loops, not `std::array::from_fn`: its closures were compiled apart,
-                // without AVX-512, and every load became a function call.
+                // without AVX-512, and every load became a function call. Lanes past `teams`
+                // are zero, as in the scalar transpose.
                 let mut r = [_mm512_setzero_ps(); 16];
-                for (l, row) in r.iter_mut().enumerate() {
+                for (l, row) in r.iter_mut().enumerate().take(teams) {
                     *row = _mm512_loadu_ps(rows.as_ptr().add(l * row_len + 16 * b));
                 }
                 // Stage 1, within 128-bit lanes: pairs of rows interleaved.
@@ -287,13 +395,22 @@ impl LaneMath for Avx512Fast {
             let (x, y) = (avx512::load(dx), avx512::load(dy));
             let d2 = _mm512_fmadd_ps(x, x, _mm512_mul_ps(y, y));
             let turn = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(d2, _mm512_set1_ps(min_step * min_step));
-            let inv = avx512::rsqrt(_mm512_max_ps(d2, _mm512_set1_ps(f32::MIN_POSITIVE)));
+            // Lanes that keep their heading get a square root of `min_step^2`, not of a tiny or
+            // zero `d2`: the Newton step's `0.5 d2` would be subnormal there (padding lanes of
+            // a part group do not move), and a subnormal costs a microcode assist each time:
+            // these few lines took 11% of the kernel's time.
+            let inv = avx512::rsqrt(_mm512_max_ps(d2, _mm512_set1_ps(min_step * min_step)));
             (
                 avx512::store(_mm512_mask_mul_ps(avx512::load(cos), turn, x, inv)),
                 avx512::store(_mm512_mask_mul_ps(avx512::load(sin), turn, y, inv)),
             )
         }
     }
+    #[inline(always)]
+    fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
+        ExactAvx512::add_quadrant(acc, u, v, value)
+    }
+
     #[inline(always)]
     fn below(v: Lanes, threshold: f32) -> u32 {
         ExactAvx512::below(v, threshold)
@@ -320,19 +437,21 @@ mod avx2 {
     /// permute), two per 16 teams, the rest one float at a time.
     #[inline(always)]
     pub(super) unsafe fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
-        if rows.len() != 16 * row_len {
+        let teams = rows.len() / row_len.max(1);
+        if teams > 16 || rows.len() != teams * row_len {
             return super::transpose_scalar(rows, row_len, out, 0);
         }
         let blocks = out.len().min(row_len) / 8;
         for b in 0..blocks {
             for half in 0..2 {
-                // SAFETY: team 8 half + i reads rows[(8 half + i) row_len + 8 b .. + 8], inside
-                // `rows` since 8 b + 8 <= row_len; out[8 b + j] has 16 floats, of which this
-                // writes 8 from 8 half. The caller runs with AVX.
+                // SAFETY: team 8 half + i < teams reads rows[(8 half + i) row_len + 8 b .. + 8],
+                // inside `rows` since 8 b + 8 <= row_len; out[8 b + j] has 16 floats, of which
+                // this writes 8 from 8 half. The caller runs with AVX.
                 unsafe {
-                    // Plain loops, not `std::array::from_fn` (see the AVX-512 transpose).
+                    // Plain loops, not `std::array::from_fn` (see the AVX-512 transpose); teams
+                    // past `teams` stay zero.
                     let mut r = [_mm256_setzero_ps(); 8];
-                    for (i, row) in r.iter_mut().enumerate() {
+                    for (i, row) in r.iter_mut().enumerate().take(teams.saturating_sub(8 * half)) {
                         *row = _mm256_loadu_ps(rows.as_ptr().add((8 * half + i) * row_len + 8 * b));
                     }
                     let mut t = [_mm256_setzero_ps(); 8];
@@ -357,6 +476,18 @@ mod avx2 {
             }
         }
         super::transpose_scalar(rows, row_len, out, 8 * blocks);
+    }
+
+    /// [`super::LaneMath::below`]: two compares and two sign masks.
+    #[inline(always)]
+    pub(super) unsafe fn below(v: Lanes, threshold: f32) -> u32 {
+        // SAFETY: register-only intrinsics and `load`; the caller runs with AVX.
+        unsafe {
+            let ([lo, hi], t) = (load(v), _mm256_set1_ps(threshold));
+            let lo = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(lo, t)) as u32;
+            let hi = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(hi, t)) as u32;
+            lo | (hi << 8)
+        }
     }
 
     /// The two 8-lane halves.
@@ -470,12 +601,18 @@ impl LaneMath for Avx2Fast {
             for h in 0..2 {
                 let d2 = _mm256_fmadd_ps(x[h], x[h], _mm256_mul_ps(y[h], y[h]));
                 let turn = _mm256_cmp_ps::<_CMP_GT_OQ>(d2, _mm256_set1_ps(min_step * min_step));
-                let inv = avx2::rsqrt(_mm256_max_ps(d2, _mm256_set1_ps(f32::MIN_POSITIVE)));
+                // Not below `min_step^2`: see the AVX-512 `turn`.
+                let inv = avx2::rsqrt(_mm256_max_ps(d2, _mm256_set1_ps(min_step * min_step)));
                 c_out[h] = _mm256_blendv_ps(c[h], _mm256_mul_ps(x[h], inv), turn);
                 s_out[h] = _mm256_blendv_ps(s[h], _mm256_mul_ps(y[h], inv), turn);
             }
             (avx2::store(c_out), avx2::store(s_out))
         }
+    }
+
+    #[inline(always)]
+    fn below(v: Lanes, threshold: f32) -> u32 {
+        ExactAvx2::below(v, threshold)
     }
 
     #[inline(always)]
@@ -490,7 +627,7 @@ mod tests {
 
     fn check_transpose(transpose: impl Fn(&[f32], usize, &mut [Lanes])) {
         for row_len in [1usize, 7, 8, 15, 16, 17, 40, 101, 1212] {
-            for teams in [16usize, 5, 1] {
+            for teams in [16usize, 15, 14, 9, 8, 7, 5, 1, 0] {
                 let rows: Vec<f32> = (0..teams * row_len).map(|k| k as f32 + 0.5).collect();
                 let (mut want, mut got) = (vec![[-1.0; LANES]; row_len], vec![[-1.0; LANES]; row_len]);
                 transpose_scalar(&rows, row_len, &mut want, 0);
