@@ -329,12 +329,11 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
     for j in 0..n {
         let (xj, yj) = (s.x[j], s.y[j]);
         for (k, (xk, yk)) in s.x.iter().zip(&s.y).enumerate().skip(j + 1) {
-            let mut d2 = ZERO;
+            let (mut rx, mut ry) = (ZERO, ZERO);
             for l in 0..LANES {
-                let (rx, ry) = (xk[l] - xj[l], yk[l] - yj[l]);
-                d2[l] = rx * rx + ry * ry;
+                (rx[l], ry[l]) = (xk[l] - xj[l], yk[l] - yj[l]);
             }
-            let inv = M::over_distance(1.0, d2, d_min);
+            let inv = M::over_distance(1.0, M::norm2(rx, ry), d_min);
             s.pair_inv[j * n + k] = inv;
             s.pair_inv[k * n + j] = inv;
         }
@@ -343,15 +342,13 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
     for (j, inputs) in s.inputs.chunks_exact_mut(N_INPUTS).enumerate().take(n) {
         let (xj, yj, cj, sj) = (s.x[j], s.y[j], s.cos[j], s.sin[j]);
         let (mut poi_acc, mut rover_acc) = ([ZERO; 4], [ZERO; 4]);
-        let (mut u, mut v, mut d2) = (ZERO, ZERO, ZERO);
+        let (mut rx, mut ry) = (ZERO, ZERO);
         for ((&px, &py), &pv) in pois.clone() {
             for l in 0..LANES {
-                let (rx, ry) = (px - xj[l], py - yj[l]);
-                d2[l] = rx * rx + ry * ry;
-                u[l] = rx * cj[l] + ry * sj[l];
-                v[l] = ry * cj[l] - rx * sj[l];
+                (rx[l], ry[l]) = (px - xj[l], py - yj[l]);
             }
-            M::add_quadrant(&mut poi_acc, &u, &v, &M::over_distance(pv, d2, d_min));
+            let (u, v) = M::rotate(rx, ry, cj, sj);
+            M::add_quadrant(&mut poi_acc, &u, &v, &M::over_distance(pv, M::norm2(rx, ry), d_min));
         }
         let pair_row = &s.pair_inv[j * n..(j + 1) * n];
         for (k, ((xk, yk), inv)) in s.x.iter().zip(&s.y).zip(pair_row).enumerate() {
@@ -359,10 +356,9 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
                 continue;
             }
             for l in 0..LANES {
-                let (rx, ry) = (xk[l] - xj[l], yk[l] - yj[l]);
-                u[l] = rx * cj[l] + ry * sj[l];
-                v[l] = ry * cj[l] - rx * sj[l];
+                (rx[l], ry[l]) = (xk[l] - xj[l], yk[l] - yj[l]);
             }
+            let (u, v) = M::rotate(rx, ry, cj, sj);
             M::add_quadrant(&mut rover_acc, &u, &v, inv);
         }
         inputs[..4].copy_from_slice(&poi_acc);

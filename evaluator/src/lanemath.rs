@@ -16,6 +16,7 @@ use crate::math::{select, sigmoid_lanes};
 /// Teams per lane group.
 pub const LANES: usize = 16;
 pub type Lanes = [f32; LANES];
+const ZERO: Lanes = [0.0; LANES];
 
 /// Lane-wise operations of the rollout. The provided methods are the exact ones (correctly
 /// rounded operations in the scalar rollout's order); the fast variants override the
@@ -49,6 +50,26 @@ pub trait LaneMath {
             a[l] += b[l];
         }
         a
+    }
+
+    /// `rx^2 + ry^2`.
+    #[inline(always)]
+    fn norm2(mut rx: Lanes, ry: Lanes) -> Lanes {
+        for l in 0..LANES {
+            rx[l] = rx[l] * rx[l] + ry[l] * ry[l];
+        }
+        rx
+    }
+
+    /// `(rx, ry)` in the frame of the heading `(cos, sin)`: `(rx cos + ry sin, ry cos - rx sin)`.
+    #[inline(always)]
+    fn rotate(rx: Lanes, ry: Lanes, cos: Lanes, sin: Lanes) -> (Lanes, Lanes) {
+        let (mut u, mut v) = (ZERO, ZERO);
+        for l in 0..LANES {
+            u[l] = rx[l] * cos[l] + ry[l] * sin[l];
+            v[l] = ry[l] * cos[l] - rx[l] * sin[l];
+        }
+        (u, v)
     }
 
     /// `1 / (1 + exp(-v))`.
@@ -364,6 +385,29 @@ impl LaneMath for Avx512Fast {
     }
 
     #[inline(always)]
+    fn norm2(rx: Lanes, ry: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (x, y) = (avx512::load(rx), avx512::load(ry));
+            avx512::store(_mm512_fmadd_ps(x, x, _mm512_mul_ps(y, y)))
+        }
+    }
+
+    #[inline(always)]
+    fn rotate(rx: Lanes, ry: Lanes, cos: Lanes, sin: Lanes) -> (Lanes, Lanes) {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (x, y, c, s) = (avx512::load(rx), avx512::load(ry), avx512::load(cos), avx512::load(sin));
+            (
+                avx512::store(_mm512_fmadd_ps(x, c, _mm512_mul_ps(y, s))),
+                avx512::store(_mm512_fmsub_ps(y, c, _mm512_mul_ps(x, s))),
+            )
+        }
+    }
+
+    #[inline(always)]
     fn mul_add(acc: Lanes, w: Lanes, x: Lanes) -> Lanes {
         use std::arch::x86_64::*;
         // SAFETY: as above.
@@ -555,6 +599,34 @@ impl LaneMath for Avx2Fast {
                     _mm256_mul_ps(_mm256_set1_ps(value), avx2::rsqrt(_mm256_max_ps(*h, _mm256_set1_ps(d_min * d_min))));
             }
             avx2::store(v)
+        }
+    }
+
+    #[inline(always)]
+    fn norm2(rx: Lanes, ry: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (x, y) = (avx2::load(rx), avx2::load(ry));
+            avx2::store([
+                _mm256_fmadd_ps(x[0], x[0], _mm256_mul_ps(y[0], y[0])),
+                _mm256_fmadd_ps(x[1], x[1], _mm256_mul_ps(y[1], y[1])),
+            ])
+        }
+    }
+
+    #[inline(always)]
+    fn rotate(rx: Lanes, ry: Lanes, cos: Lanes, sin: Lanes) -> (Lanes, Lanes) {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (x, y, c, s) = (avx2::load(rx), avx2::load(ry), avx2::load(cos), avx2::load(sin));
+            let (mut u, mut v) = (x, y);
+            for h in 0..2 {
+                u[h] = _mm256_fmadd_ps(x[h], c[h], _mm256_mul_ps(y[h], s[h]));
+                v[h] = _mm256_fmsub_ps(y[h], c[h], _mm256_mul_ps(x[h], s[h]));
+            }
+            (avx2::store(u), avx2::store(v))
         }
     }
 
