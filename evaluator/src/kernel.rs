@@ -107,9 +107,8 @@ pub struct LaneRollout {
     y: Vec<Lanes>,
     cos: Vec<Lanes>,
     sin: Vec<Lanes>,
-    /// `n_rovers x n_weights`, lane `l` = team `l`.
+    /// `n_rovers x n_weights`, lane `l` = team `l`; each rover's `W1` input-major.
     weights: Vec<Lanes>,
-    inputs: Vec<Lanes>,
     hidden: Vec<Lanes>,
     outputs: Vec<Lanes>,
     /// One rover's first-layer weights while [`pack_inputs_major`] reorders them.
@@ -224,7 +223,6 @@ fn run_lanes<M: LaneMath>(
         v.resize(n, ZERO);
     }
     s.weights.resize(n * nw, ZERO);
-    s.inputs.resize(n * N_INPUTS, ZERO);
     s.hidden.resize(hidden, ZERO);
     s.outputs.resize(n * N_OUTPUTS, ZERO);
     s.pair_inv.resize(n * n, ZERO);
@@ -245,8 +243,12 @@ fn run_lanes<M: LaneMath>(
     s.traj_y[..n].copy_from_slice(&s.y);
     let d_min = domain.reward.min_distance;
     for t in 1..=domain.steps {
-        sense::<M>(s, world, d_min);
-        forward::<M>(s, hidden, nw);
+        pair_distances::<M>(s, d_min);
+        // The standard policy's 9 units as a constant: the units' sums then live in registers.
+        match hidden {
+            9 => sense_and_decide::<M, 9>(s, world, d_min, hidden, nw),
+            _ => sense_and_decide::<M, 0>(s, world, d_min, hidden, nw),
+        }
         motion::<M>(s, domain, failed);
         s.traj_x[t * n..(t + 1) * n].copy_from_slice(&s.x);
         s.traj_y[t * n..(t + 1) * n].copy_from_slice(&s.y);
@@ -320,8 +322,9 @@ fn observe<M: LaneMath>(s: &mut LaneRollout, world: &World, params: &RewardParam
     }
 }
 
+/// `1 / max(|p_k - p_j|, d_min)` of every rover pair, into `s.pair_inv`.
 #[inline(always)]
-fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
+fn pair_distances<M: LaneMath>(s: &mut LaneRollout, d_min: f32) {
     let n = s.n_rovers;
     // Every rover pair once: the distance is the same both ways (the differences are exact
     // negations), so the scalar rollout's per-direction value is reproduced bit for bit.
@@ -338,78 +341,88 @@ fn sense<M: LaneMath>(s: &mut LaneRollout, world: &World, d_min: f32) {
             s.pair_inv[k * n + j] = inv;
         }
     }
-    let pois = world.poi_x.iter().zip(&world.poi_y).zip(&world.poi_value);
-    for (j, inputs) in s.inputs.chunks_exact_mut(N_INPUTS).enumerate().take(n) {
-        let (xj, yj, cj, sj) = (s.x[j], s.y[j], s.cos[j], s.sin[j]);
-        let (mut poi_acc, mut rover_acc) = ([ZERO; 4], [ZERO; 4]);
-        let (mut rx, mut ry) = (ZERO, ZERO);
-        for ((&px, &py), &pv) in pois.clone() {
-            for l in 0..LANES {
-                (rx[l], ry[l]) = (px - xj[l], py - yj[l]);
-            }
-            let (u, v) = M::rotate(rx, ry, cj, sj);
-            M::add_quadrant(&mut poi_acc, &u, &v, &M::over_distance(pv, M::norm2(rx, ry), d_min));
-        }
-        let pair_row = &s.pair_inv[j * n..(j + 1) * n];
-        for (k, ((xk, yk), inv)) in s.x.iter().zip(&s.y).zip(pair_row).enumerate() {
-            if k == j {
-                continue;
-            }
-            for l in 0..LANES {
-                (rx[l], ry[l]) = (xk[l] - xj[l], yk[l] - yj[l]);
-            }
-            let (u, v) = M::rotate(rx, ry, cj, sj);
-            M::add_quadrant(&mut rover_acc, &u, &v, inv);
-        }
-        inputs[..4].copy_from_slice(&poi_acc);
-        inputs[4..].copy_from_slice(&rover_acc);
-    }
 }
 
+/// Senses and runs the policy of one rover after the other, into `s.outputs`: a rover's policy
+/// (long chains of dependent operations on weights that come from L2) overlaps the next
+/// rover's sensing; sensing every rover first and then every policy left the CPU waiting.
+/// `H > 0` is the number of units, known at compile time; `H = 0` takes it from `hidden`.
 #[inline(always)]
-fn forward<M: LaneMath>(s: &mut LaneRollout, hidden: usize, nw: usize) {
-    // The standard policy's 9 units as a constant: the units' sums then live in registers.
-    match hidden {
-        9 => forward_units::<M, 9>(s, hidden, nw),
-        _ => forward_units::<M, 0>(s, hidden, nw),
-    }
-}
-
-/// The policy forward of every rover. `H > 0` is the number of units, known at compile
-/// time; `H = 0` takes it from `hidden` and keeps the sums in `s.hidden`.
-#[inline(always)]
-fn forward_units<M: LaneMath, const H: usize>(s: &mut LaneRollout, hidden: usize, nw: usize) {
-    let n = s.n_rovers;
-    let rovers =
-        s.weights.chunks_exact(nw).zip(s.inputs.chunks_exact(N_INPUTS)).zip(s.outputs.chunks_exact_mut(N_OUTPUTS));
+fn sense_and_decide<M: LaneMath, const H: usize>(
+    s: &mut LaneRollout,
+    world: &World,
+    d_min: f32,
+    hidden: usize,
+    nw: usize,
+) {
     let mut fixed = [ZERO; H];
-    for ((w, inputs), outputs) in rovers.take(n) {
-        let (w1, rest) = w.split_at(hidden * N_INPUTS);
-        let (b1, rest) = rest.split_at(hidden);
-        let (w2, b2) = rest.split_at(N_OUTPUTS * hidden);
-        // Inputs outer, units inner: the units' sums are independent chains the CPU overlaps
-        // (unit after unit, each term waited on the one before). Each sum still adds its terms
-        // in input order from zero, so the bits are the scalar rollout's. `w1` is input-major
-        // here (see `pack_inputs_major`): row `i` holds every unit's weight of input `i`.
+    for j in 0..s.n_rovers {
+        let inputs = sense::<M>(s, world, j, d_min);
         let h: &mut [Lanes] = if H > 0 { &mut fixed } else { &mut s.hidden[..hidden] };
-        h.fill(ZERO);
-        for (&x, w1i) in inputs.iter().zip(w1.chunks_exact(hidden)) {
-            for (acc, &w) in h.iter_mut().zip(w1i) {
-                *acc = M::mul_add(*acc, w, x);
-            }
-        }
-        for (acc, &b1k) in h.iter_mut().zip(b1) {
-            *acc = M::sigmoid(M::add(*acc, b1k));
-        }
-        let (w2a, w2b) = w2.split_at(hidden);
-        let (mut a, mut b) = (ZERO, ZERO);
-        for ((&wa, &wb), &hk) in w2a.iter().zip(w2b).zip(h.iter()) {
-            a = M::mul_add(a, wa, hk);
-            b = M::mul_add(b, wb, hk);
-        }
-        outputs[0] = M::sigmoid(M::add(a, b2[0]));
-        outputs[1] = M::sigmoid(M::add(b, b2[1]));
+        let [a, b] = policy::<M>(&s.weights[j * nw..(j + 1) * nw], &inputs, h);
+        s.outputs[j * N_OUTPUTS] = a;
+        s.outputs[j * N_OUTPUTS + 1] = b;
     }
+}
+
+/// The sensor inputs of rover `j`: POI values and rover counts over distance, by quadrant.
+#[inline(always)]
+fn sense<M: LaneMath>(s: &LaneRollout, world: &World, j: usize, d_min: f32) -> [Lanes; N_INPUTS] {
+    let n = s.n_rovers;
+    let pois = world.poi_x.iter().zip(&world.poi_y).zip(&world.poi_value);
+    let (xj, yj, cj, sj) = (s.x[j], s.y[j], s.cos[j], s.sin[j]);
+    let (mut poi_acc, mut rover_acc) = ([ZERO; 4], [ZERO; 4]);
+    let (mut rx, mut ry) = (ZERO, ZERO);
+    for ((&px, &py), &pv) in pois {
+        for l in 0..LANES {
+            (rx[l], ry[l]) = (px - xj[l], py - yj[l]);
+        }
+        let (u, v) = M::rotate(rx, ry, cj, sj);
+        M::add_quadrant(&mut poi_acc, &u, &v, &M::over_distance(pv, M::norm2(rx, ry), d_min));
+    }
+    let pair_row = &s.pair_inv[j * n..(j + 1) * n];
+    for (k, ((xk, yk), inv)) in s.x.iter().zip(&s.y).zip(pair_row).enumerate() {
+        if k == j {
+            continue;
+        }
+        for l in 0..LANES {
+            (rx[l], ry[l]) = (xk[l] - xj[l], yk[l] - yj[l]);
+        }
+        let (u, v) = M::rotate(rx, ry, cj, sj);
+        M::add_quadrant(&mut rover_acc, &u, &v, inv);
+    }
+    let [p0, p1, p2, p3] = poi_acc;
+    let [r0, r1, r2, r3] = rover_acc;
+    [p0, p1, p2, p3, r0, r1, r2, r3]
+}
+
+/// One rover's policy on its inputs: the two outputs. `w` is the rover's weights with `W1`
+/// input-major (see `pack_inputs_major`); `h` holds the units' sums (as many as units).
+#[inline(always)]
+fn policy<M: LaneMath>(w: &[Lanes], inputs: &[Lanes; N_INPUTS], h: &mut [Lanes]) -> [Lanes; N_OUTPUTS] {
+    let hidden = h.len();
+    let (w1, rest) = w.split_at(hidden * N_INPUTS);
+    let (b1, rest) = rest.split_at(hidden);
+    let (w2, b2) = rest.split_at(N_OUTPUTS * hidden);
+    // Inputs outer, units inner: the units' sums are independent chains the CPU overlaps
+    // (unit after unit, each term waited on the one before). Each sum still adds its terms
+    // in input order from zero, so the bits are the scalar rollout's.
+    h.fill(ZERO);
+    for (&x, w1i) in inputs.iter().zip(w1.chunks_exact(hidden)) {
+        for (acc, &w) in h.iter_mut().zip(w1i) {
+            *acc = M::mul_add(*acc, w, x);
+        }
+    }
+    for (acc, &b1k) in h.iter_mut().zip(b1) {
+        *acc = M::sigmoid(M::add(*acc, b1k));
+    }
+    let (w2a, w2b) = w2.split_at(hidden);
+    let (mut a, mut b) = (ZERO, ZERO);
+    for ((&wa, &wb), &hk) in w2a.iter().zip(w2b).zip(h.iter()) {
+        a = M::mul_add(a, wa, hk);
+        b = M::mul_add(b, wb, hk);
+    }
+    [M::sigmoid(M::add(a, b2[0])), M::sigmoid(M::add(b, b2[1]))]
 }
 
 #[inline(always)]
