@@ -242,7 +242,7 @@ impl OneType {
         value: f32,
         params: &RewardParams,
         variants: usize,
-        out: &mut [f32; MAX_REQUIREMENT],
+        out: &mut [f32; NEED],
     ) {
         let stride = NEED + 1;
         let count = self.blocks[sight.block as usize].count as usize;
@@ -253,8 +253,9 @@ impl OneType {
         // correctly rounded there too). The sums are branch-free selects over `NEED`
         // positions, in the general path's order: adding `+0.0` for a skipped position leaves
         // a positive partial sum exactly as it was.
-        let mut sums = [1.0f32; MAX_REQUIREMENT];
-        let mut observed = [false; MAX_REQUIREMENT];
+        // `NEED` slots: D++ needs at most `NEED - 1` copies (see `MAX_REQUIREMENT`).
+        let mut sums = [1.0f32; NEED];
+        let mut observed = [false; NEED];
         // Removed: the `NEED` closest of the others, ascending.
         let mut sum = 0.0f32;
         for k in 0..=NEED {
@@ -315,10 +316,10 @@ impl OneType {
         for run in sights.chunk_by(|a, b| poi_of(a) == poi_of(b)) {
             let p = poi_of(&run[0]) as usize;
             let base = &self.base_obs[p * n_states..(p + 1) * n_states];
-            let mut values = [0.0f32; MAX_REQUIREMENT];
+            let mut values = [0.0f32; NEED];
             if params.time_aggregation == TimeAggregation::Max {
                 // max is exact: the maximum of the same values in any order has the same bits.
-                let mut best = [f32::NEG_INFINITY; MAX_REQUIREMENT];
+                let mut best = [f32::NEG_INFINITY; NEED];
                 let mut touches_best = false;
                 for &s in run {
                     self.variants::<NEED>(s, pois.value[p], params, variants, &mut values);
