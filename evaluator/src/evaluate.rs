@@ -38,6 +38,24 @@ impl Checked<'_> {
 /// vectorises (a short-circuiting search does not, and cost about 8% of a G evaluation's
 /// instructions); only a block that has one is searched again to name it.
 pub fn first_non_finite(values: &[f32]) -> Option<usize> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 checked just above.
+        return unsafe { first_non_finite_avx2(values) };
+    }
+    first_non_finite_in_blocks(values)
+}
+
+/// [`first_non_finite`] compiled for AVX2: eight lanes a step instead of SSE2's four (a batch
+/// is scanned once in the learner and once in the evaluator).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn first_non_finite_avx2(values: &[f32]) -> Option<usize> {
+    first_non_finite_in_blocks(values)
+}
+
+#[inline(always)]
+fn first_non_finite_in_blocks(values: &[f32]) -> Option<usize> {
     const BLOCK: usize = 256;
     values.chunks(BLOCK).enumerate().find_map(|(b, block)| {
         let all_finite = block.iter().fold(true, |ok, w| ok & (w.to_bits() & 0x7f80_0000 != 0x7f80_0000));
@@ -230,5 +248,30 @@ impl Evaluator {
     /// The trajectory of the last team evaluated.
     pub fn trajectory(&self) -> &Trajectory {
         &self.trajectory
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn first_non_finite_finds_the_first_bad_value_on_every_path() {
+        for len in [0usize, 1, 7, 255, 256, 257, 1000] {
+            let clean: Vec<f32> = (0..len).map(|k| k as f32 * 0.25 - 3.0).collect();
+            assert_eq!(first_non_finite(&clean), None, "len {len}");
+            for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                for at in [0, len / 3, len.saturating_sub(1)].into_iter().filter(|&at| at < len) {
+                    let mut values = clean.clone();
+                    values[at] = bad;
+                    // A second bad value later: the first is the one named.
+                    if at + 300 < len {
+                        values[at + 300] = f32::NAN;
+                    }
+                    assert_eq!(first_non_finite(&values), Some(at), "len {len}, {bad} at {at}");
+                    assert_eq!(first_non_finite_in_blocks(&values), Some(at), "len {len}, {bad} at {at}");
+                }
+            }
+        }
     }
 }
