@@ -103,7 +103,7 @@ impl OneType {
             };
         }
         const _: () = assert!(MAX_REQUIREMENT == 9);
-        let g = by_need!(self.build(pois, n_counted, observed, n_rovers, params));
+        let g = by_need!(self.build(pois, n_counted, observed, n_rovers, params, kind != RewardKind::G));
         by_need!(self.rovers(g, pois, params, kind, out));
         g
     }
@@ -137,8 +137,8 @@ impl OneType {
         }
     }
 
-    /// Builds the blocks and sightings from the observations (by POI, state, rover) and
-    /// returns `G(z)`.
+    /// Builds the blocks and, with `counterfactuals` (D and D++; G needs only the block
+    /// values), the sightings from the observations (by POI, state, rover) and returns `G(z)`.
     fn build<const NEED: usize>(
         &mut self,
         pois: PoiView<'_>,
@@ -146,6 +146,7 @@ impl OneType {
         observed: &[Observed],
         n_rovers: usize,
         params: &RewardParams,
+        counterfactuals: bool,
     ) -> f32 {
         let (need, stride) = (NEED, NEED + 1);
         self.total_required = params.total_required() as f32;
@@ -182,13 +183,18 @@ impl OneType {
                 let distance = if seen.distance < min_distance { min_distance } else { seen.distance };
                 let (distances, rovers) = (&mut top_distance[..stride], &mut top_rover[..stride]);
                 insert_sorted(distances, rovers, count, distance, seen.rover);
-                self.observes[seen.rover as usize] = true;
+                if counterfactuals {
+                    self.observes[seen.rover as usize] = true;
+                }
                 count += 1;
                 k += 1;
             }
             if count >= need {
                 let sum = top_distance[..need].iter().fold(0.0f32, |s, &d| s + d);
                 self.base_obs[p * n_states + si] = block_value(params, self.total_required, pois.value[p], sum);
+            }
+            if !counterfactuals {
+                continue;
             }
             for &j in &top_rover[..count.min(need)] {
                 self.cursor[j as usize] += 1;
@@ -198,6 +204,10 @@ impl OneType {
             self.rover[at..at + stride].copy_from_slice(&top_rover[..stride]);
             self.blocks[n_blocks] = Block { poi: p as u32, state: si as u32, count: count as u32 };
             n_blocks += 1;
+        }
+        let g = self.base_poi_values(pois, params, counterfactuals);
+        if !counterfactuals {
+            return g;
         }
         self.offsets.clear();
         self.offsets.push(0);
@@ -218,6 +228,13 @@ impl OneType {
                 *at += 1;
             }
         }
+        g
+    }
+
+    /// Every POI's time aggregate of the real team (and, with `best`, the first state that
+    /// attains it), from the block values; returns their sum, `G(z)`.
+    fn base_poi_values(&mut self, pois: PoiView<'_>, params: &RewardParams, best: bool) -> f32 {
+        let n_states = self.n_states;
         self.base_poi.clear();
         self.base_best.clear();
         for p in 0..pois.len() {
@@ -225,7 +242,9 @@ impl OneType {
             let values = &self.base_obs[p * n_states..(p + 1) * n_states];
             let aggregate = aggregate_time(params.time_aggregation, values.iter().copied());
             self.base_poi.push(aggregate);
-            self.base_best.push(values.iter().position(|&v| v == aggregate).unwrap_or(0) as u32);
+            if best {
+                self.base_best.push(values.iter().position(|&v| v == aggregate).unwrap_or(0) as u32);
+            }
         }
         self.base_poi.iter().sum()
     }
