@@ -343,10 +343,11 @@ fn pair_distances<M: LaneMath>(s: &mut LaneRollout, d_min: f32) {
     }
 }
 
-/// Senses and runs the policy of one rover after the other, into `s.outputs`: a rover's policy
-/// (long chains of dependent operations on weights that come from L2) overlaps the next
-/// rover's sensing; sensing every rover first and then every policy left the CPU waiting.
-/// `H > 0` is the number of units, known at compile time; `H = 0` takes it from `hidden`.
+/// Senses and runs the policy of one rover after the other, into `s.outputs`: the same work
+/// as every sensing and then every policy, with a rover's policy (long chains of dependent
+/// operations on weights that come from L2) next to the following rover's independent
+/// sensing, and no buffer of inputs. `H > 0` is the number of units, known at compile time;
+/// `H = 0` takes it from `hidden`.
 #[inline(always)]
 fn sense_and_decide<M: LaneMath, const H: usize>(
     s: &mut LaneRollout,
@@ -400,6 +401,7 @@ fn sense<M: LaneMath>(s: &LaneRollout, world: &World, j: usize, d_min: f32) -> [
 /// input-major (see `pack_inputs_major`); `h` holds the units' sums (as many as units).
 #[inline(always)]
 fn policy<M: LaneMath>(w: &[Lanes], inputs: &[Lanes; N_INPUTS], h: &mut [Lanes]) -> [Lanes; N_OUTPUTS] {
+    const _: () = assert!(N_OUTPUTS == 2, "the output layer below is written for two outputs");
     let hidden = h.len();
     let (w1, rest) = w.split_at(hidden * N_INPUTS);
     let (b1, rest) = rest.split_at(hidden);
