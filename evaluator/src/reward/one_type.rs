@@ -21,6 +21,43 @@ use super::{Observed, PoiView, aggregate_replaced, aggregate_time, block_value, 
 /// D++ then needs at most `MAX_REQUIREMENT - 1` copies of a rover (more score the same).
 pub(super) const MAX_REQUIREMENT: usize = 9;
 
+/// `COPY_ORDER[need - 1][r][n]`: the positions, in a block's ascending distances, of the
+/// `need` terms summed for the rover of rank `r` with `n` copies of it added: the closest up
+/// to the rover itself, then `min(n, need - 1 - r)` copies at its distance, then the next
+/// ones. Ranks and copy counts past `need - 1` are never asked for.
+const COPY_ORDER: [[[[u8; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT] = copy_order();
+
+const fn copy_order() -> [[[[u8; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT] {
+    let mut table = [[[[0u8; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT];
+    let mut need = 1;
+    while need <= MAX_REQUIREMENT {
+        let mut r = 0;
+        while r < need {
+            let room = need - 1 - r;
+            let mut n = 1;
+            while n < MAX_REQUIREMENT {
+                let copies = if n < room { n } else { room };
+                let mut m = 0;
+                while m < need {
+                    let at = if m <= r {
+                        m
+                    } else if m <= r + copies {
+                        r
+                    } else {
+                        m - copies
+                    };
+                    table[need - 1][r][n][m] = at as u8;
+                    m += 1;
+                }
+                n += 1;
+            }
+            r += 1;
+        }
+        need += 1;
+    }
+    table
+}
+
 /// One observed (POI, state) block.
 #[derive(Clone, Copy, Debug, Default)]
 struct Block {
@@ -284,19 +321,12 @@ impl OneType {
         // With `n` copies: the closest up to the rover itself, then `min(n, room)` copies at
         // its distance, then the next ones (equal distances are equal values, so which of
         // them comes first does not change a bit).
-        let room = NEED - 1 - r;
+        // The positions come from a table built at compile time (`COPY_ORDER`).
+        let order = &COPY_ORDER[NEED - 1][r.min(MAX_REQUIREMENT - 1)];
         for n in 1..variants {
-            let copies = n.min(room);
             let mut sum = 0.0f32;
-            for m in 0..NEED {
-                let at = if m <= r {
-                    m
-                } else if m <= r + copies {
-                    r
-                } else {
-                    m - copies
-                };
-                sum += d[at.min(NEED)];
+            for &at in &order[n.min(MAX_REQUIREMENT - 1)][..NEED] {
+                sum += d[(at as usize).min(NEED)];
             }
             (sums[n], observed[n]) = (sum, count + n >= NEED);
         }
