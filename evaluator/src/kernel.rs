@@ -111,8 +111,10 @@ pub struct LaneRollout {
     weights: Vec<Lanes>,
     hidden: Vec<Lanes>,
     outputs: Vec<Lanes>,
-    /// One rover's first-layer weights while [`pack_inputs_major`] reorders them.
-    w1_scratch: Vec<Lanes>,
+    /// Where each weight of a team goes in `weights` (see [`weight_places`]), and for which
+    /// `(n_rovers, hidden)`.
+    places: Vec<u32>,
+    places_for: (usize, usize),
     /// `n x n`: `1 / max(|p_k - p_j|, d_min)` of every rover pair, computed once per pair.
     pair_inv: Vec<Lanes>,
     /// `(T + 1) x n` positions.
@@ -230,8 +232,11 @@ fn run_lanes<M: LaneMath>(
     s.traj_y.resize(domain.n_states() * n, ZERO);
     // Lane l of row (j, w) is team l's weight w of rover j. Lanes past `teams` keep zero
     // weights and are never read back.
-    M::transpose(&weights[..teams * n * nw], n * nw, &mut s.weights);
-    pack_inputs_major(&mut s.weights, &mut s.w1_scratch, hidden, nw);
+    if s.places_for != (n, hidden) || s.places.len() != n * nw {
+        weight_places(&mut s.places, n, hidden, nw);
+        s.places_for = (n, hidden);
+    }
+    M::transpose(&weights[..teams * n * nw], n * nw, &mut s.weights, &s.places);
     for j in 0..n {
         let (c, sn) = ((world.start_heading[j] as f64).cos() as f32, (world.start_heading[j] as f64).sin() as f32);
         s.x[j] = [world.start_x[j]; LANES];
@@ -256,17 +261,15 @@ fn run_lanes<M: LaneMath>(
     observe::<M>(s, world, &domain.reward, teams);
 }
 
-/// Reorders each rover's `W1 [H][8]` block to `[8][H]` (input-major) in place, so the
-/// forward pass sums every unit at once along consecutive rows.
-fn pack_inputs_major(weights: &mut [Lanes], scratch: &mut Vec<Lanes>, hidden: usize, nw: usize) {
-    let len = hidden * N_INPUTS;
-    for rover in weights.chunks_exact_mut(nw) {
-        scratch.clear();
-        scratch.extend_from_slice(&rover[..len]);
-        for (k, unit) in scratch.chunks_exact(N_INPUTS).enumerate() {
-            for (i, &w) in unit.iter().enumerate() {
-                rover[i * hidden + k] = w;
-            }
+/// The lane row of every weight of a team: rover by rover, each rover's `W1 [H][8]` block
+/// input-major (`[8][H]`), so the policy sums every unit at once along consecutive rows; the
+/// rest of a rover's weights in order. The transpose writes each row straight to its place.
+fn weight_places(places: &mut Vec<u32>, n: usize, hidden: usize, nw: usize) {
+    places.clear();
+    for j in 0..n {
+        for w in 0..nw {
+            let at = if w < hidden * N_INPUTS { (w % N_INPUTS) * hidden + w / N_INPUTS } else { w };
+            places.push((j * nw + at) as u32);
         }
     }
 }
@@ -398,7 +401,7 @@ fn sense<M: LaneMath>(s: &LaneRollout, world: &World, j: usize, d_min: f32) -> [
 }
 
 /// One rover's policy on its inputs: the two outputs. `w` is the rover's weights with `W1`
-/// input-major (see `pack_inputs_major`); `h` holds the units' sums (as many as units).
+/// input-major (see `weight_places`); `h` holds the units' sums (as many as units).
 #[inline(always)]
 fn policy<M: LaneMath>(w: &[Lanes], inputs: &[Lanes; N_INPUTS], h: &mut [Lanes]) -> [Lanes; N_OUTPUTS] {
     const _: () = assert!(N_OUTPUTS == 2, "the output layer below is written for two outputs");

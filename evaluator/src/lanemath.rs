@@ -121,20 +121,22 @@ pub trait LaneMath {
         }
     }
 
-    /// `out[r][l] = rows[l * row_len + r]` for the first `rows.len() / row_len` teams `l`,
-    /// zero in the other lanes: team-major weights into lane layout.
+    /// `out[place[r]][l] = rows[l * row_len + r]` for the first `rows.len() / row_len` teams
+    /// `l`, zero in the other lanes, for `r < min(row_len, out.len())`: team-major weights
+    /// into lane layout, each row where `place` puts it.
     #[inline(always)]
-    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
-        transpose_scalar(rows, row_len, out, 0);
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes], place: &[u32]) {
+        transpose_scalar(rows, row_len, out, place, 0);
     }
 }
 
 /// [`LaneMath::transpose`] of rows `from..` one float at a time.
 #[inline(always)]
-fn transpose_scalar(rows: &[f32], row_len: usize, out: &mut [Lanes], from: usize) {
+fn transpose_scalar(rows: &[f32], row_len: usize, out: &mut [Lanes], place: &[u32], from: usize) {
     let teams = rows.len() / row_len.max(1);
     // Row by row (contiguous stores, strided loads): a scatter per team was 17% of the kernel.
-    for (r, row) in out.iter_mut().enumerate().skip(from) {
+    for (r, &at) in place.iter().enumerate().take(out.len().min(row_len)).skip(from) {
+        let row = &mut out[at as usize];
         for l in 0..LANES {
             row[l] = if l < teams { rows[l * row_len + r] } else { 0.0 };
         }
@@ -185,9 +187,9 @@ impl LaneMath for ExactAvx2 {
     }
 
     #[inline(always)]
-    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes], place: &[u32]) {
         // SAFETY: only inlined into kernels compiled with AVX2 (see the module doc).
-        unsafe { avx2::transpose(rows, row_len, out) }
+        unsafe { avx2::transpose(rows, row_len, out, place) }
     }
 }
 
@@ -225,9 +227,9 @@ impl LaneMath for ExactAvx512 {
     }
 
     #[inline(always)]
-    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes], place: &[u32]) {
         // SAFETY: as above.
-        unsafe { avx512::transpose(rows, row_len, out) }
+        unsafe { avx512::transpose(rows, row_len, out, place) }
     }
 }
 
@@ -294,12 +296,12 @@ mod avx512 {
     /// [`super::LaneMath::transpose`]: 16 x 16 blocks in registers (four shuffle stages),
     /// the rest one float at a time.
     #[inline(always)]
-    pub(super) unsafe fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+    pub(super) unsafe fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes], place: &[u32]) {
         let teams = rows.len() / row_len.max(1);
         if teams > 16 || rows.len() != teams * row_len {
-            return super::transpose_scalar(rows, row_len, out, 0);
+            return super::transpose_scalar(rows, row_len, out, place, 0);
         }
-        let blocks = out.len().min(row_len) / 16;
+        let blocks = out.len().min(row_len).min(place.len()) / 16;
         for b in 0..blocks {
             // SAFETY: lane l < teams reads rows[l * row_len + 16 b .. + 16], inside `rows`
             // since 16 b + 16 <= row_len; the caller runs with AVX-512F.
@@ -330,15 +332,15 @@ mod avx512 {
                     let v1 = _mm512_shuffle_f32x4::<0xDD>(u[c], u[4 + c]);
                     let w0 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
                     let w1 = _mm512_shuffle_f32x4::<0xDD>(u[8 + c], u[12 + c]);
-                    let base = 16 * b;
-                    out[base + c] = store(_mm512_shuffle_f32x4::<0x88>(v0, w0));
-                    out[base + 4 + c] = store(_mm512_shuffle_f32x4::<0x88>(v1, w1));
-                    out[base + 8 + c] = store(_mm512_shuffle_f32x4::<0xDD>(v0, w0));
-                    out[base + 12 + c] = store(_mm512_shuffle_f32x4::<0xDD>(v1, w1));
+                    let at = |k: usize| place[16 * b + k] as usize;
+                    out[at(c)] = store(_mm512_shuffle_f32x4::<0x88>(v0, w0));
+                    out[at(4 + c)] = store(_mm512_shuffle_f32x4::<0x88>(v1, w1));
+                    out[at(8 + c)] = store(_mm512_shuffle_f32x4::<0xDD>(v0, w0));
+                    out[at(12 + c)] = store(_mm512_shuffle_f32x4::<0xDD>(v1, w1));
                 }
             }
         }
-        super::transpose_scalar(rows, row_len, out, 16 * blocks);
+        super::transpose_scalar(rows, row_len, out, place, 16 * blocks);
     }
 
     /// `1 / sqrt(x)` for `x > 0`: estimate (relative error 2^-14) and one Newton step.
@@ -461,8 +463,8 @@ impl LaneMath for Avx512Fast {
     }
 
     #[inline(always)]
-    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
-        ExactAvx512::transpose(rows, row_len, out)
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes], place: &[u32]) {
+        ExactAvx512::transpose(rows, row_len, out, place)
     }
 }
 
@@ -480,17 +482,17 @@ mod avx2 {
     /// [`super::LaneMath::transpose`]: 8 x 8 blocks in registers (unpack, shuffle, lane
     /// permute), two per 16 teams, the rest one float at a time.
     #[inline(always)]
-    pub(super) unsafe fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
+    pub(super) unsafe fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes], place: &[u32]) {
         let teams = rows.len() / row_len.max(1);
         if teams > 16 || rows.len() != teams * row_len {
-            return super::transpose_scalar(rows, row_len, out, 0);
+            return super::transpose_scalar(rows, row_len, out, place, 0);
         }
-        let blocks = out.len().min(row_len) / 8;
+        let blocks = out.len().min(row_len).min(place.len()) / 8;
         for b in 0..blocks {
             for half in 0..2 {
                 // SAFETY: team 8 half + i < teams reads rows[(8 half + i) row_len + 8 b .. + 8],
-                // inside `rows` since 8 b + 8 <= row_len; out[8 b + j] has 16 floats, of which
-                // this writes 8 from 8 half. The caller runs with AVX.
+                // inside `rows` since 8 b + 8 <= row_len; out[place[8 b + j]] (bounds checked)
+                // has 16 floats, of which this writes 8 from 8 half. The caller runs with AVX.
                 unsafe {
                     // Plain loops, not `std::array::from_fn` (see the AVX-512 transpose); teams
                     // past `teams` stay zero.
@@ -513,13 +515,14 @@ mod avx2 {
                     for c in 0..4 {
                         let low = _mm256_permute2f128_ps::<0x20>(u[c], u[4 + c]);
                         let high = _mm256_permute2f128_ps::<0x31>(u[c], u[4 + c]);
-                        _mm256_storeu_ps(out[8 * b + c].as_mut_ptr().add(8 * half), low);
-                        _mm256_storeu_ps(out[8 * b + 4 + c].as_mut_ptr().add(8 * half), high);
+                        let at = |k: usize| place[8 * b + k] as usize;
+                        _mm256_storeu_ps(out[at(c)].as_mut_ptr().add(8 * half), low);
+                        _mm256_storeu_ps(out[at(4 + c)].as_mut_ptr().add(8 * half), high);
                     }
                 }
             }
         }
-        super::transpose_scalar(rows, row_len, out, 8 * blocks);
+        super::transpose_scalar(rows, row_len, out, place, 8 * blocks);
     }
 
     /// [`super::LaneMath::below`]: two compares and two sign masks.
@@ -688,8 +691,8 @@ impl LaneMath for Avx2Fast {
     }
 
     #[inline(always)]
-    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes]) {
-        ExactAvx2::transpose(rows, row_len, out)
+    fn transpose(rows: &[f32], row_len: usize, out: &mut [Lanes], place: &[u32]) {
+        ExactAvx2::transpose(rows, row_len, out, place)
     }
 }
 
@@ -697,14 +700,24 @@ impl LaneMath for Avx2Fast {
 mod tests {
     use super::*;
 
-    fn check_transpose(transpose: impl Fn(&[f32], usize, &mut [Lanes])) {
+    fn check_transpose(transpose: impl Fn(&[f32], usize, &mut [Lanes], &[u32])) {
         for row_len in [1usize, 7, 8, 15, 16, 17, 40, 101, 1212] {
-            for teams in [16usize, 15, 14, 9, 8, 7, 5, 1, 0] {
-                let rows: Vec<f32> = (0..teams * row_len).map(|k| k as f32 + 0.5).collect();
-                let (mut want, mut got) = (vec![[-1.0; LANES]; row_len], vec![[-1.0; LANES]; row_len]);
-                transpose_scalar(&rows, row_len, &mut want, 0);
-                transpose(&rows, row_len, &mut got);
-                assert_eq!(want, got, "row_len {row_len}, teams {teams}");
+            // In order, and scrambled (a stride coprime to the length).
+            let scrambled: Vec<u32> = (0..row_len).map(|r| ((r * 37 + 5) % row_len) as u32).collect();
+            for place in [(0..row_len as u32).collect::<Vec<u32>>(), scrambled] {
+                for teams in [16usize, 15, 14, 9, 8, 7, 5, 1, 0] {
+                    let rows: Vec<f32> = (0..teams * row_len).map(|k| k as f32 + 0.5).collect();
+                    let (mut want, mut got) = (vec![[-1.0; LANES]; row_len], vec![[-1.0; LANES]; row_len]);
+                    transpose_scalar(&rows, row_len, &mut want, &place, 0);
+                    for (r, &at) in place.iter().enumerate() {
+                        for l in 0..LANES {
+                            let value = if l < teams { rows[l * row_len + r] } else { 0.0 };
+                            assert_eq!(want[at as usize][l], value, "scalar: row {r}, lane {l}");
+                        }
+                    }
+                    transpose(&rows, row_len, &mut got, &place);
+                    assert_eq!(want, got, "row_len {row_len}, teams {teams}");
+                }
             }
         }
     }
@@ -713,11 +726,11 @@ mod tests {
     fn wide_transposes_equal_the_scalar_one() {
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: AVX2 checked just above.
-            check_transpose(|r, n, o| unsafe { avx2::transpose(r, n, o) });
+            check_transpose(|r, n, o, p| unsafe { avx2::transpose(r, n, o, p) });
         }
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: AVX-512F checked just above.
-            check_transpose(|r, n, o| unsafe { avx512::transpose(r, n, o) });
+            check_transpose(|r, n, o, p| unsafe { avx512::transpose(r, n, o, p) });
         }
     }
 }
