@@ -230,9 +230,9 @@ fn run_lanes<M: LaneMath>(
     s.pair_inv.resize(n * n, ZERO);
     s.traj_x.resize(domain.n_states() * n, ZERO);
     s.traj_y.resize(domain.n_states() * n, ZERO);
-    // Lane l of row (j, w) is team l's weight w of rover j. Lanes past `teams` keep zero
-    // weights and are never read back.
-    if s.places_for != (n, hidden) || s.places.len() != n * nw {
+    // Lane l of row `places[j nw + w]` is team l's weight w of rover j. Lanes past `teams`
+    // get zero weights and are never read back.
+    if s.places_for != (n, hidden) {
         weight_places(&mut s.places, n, hidden, nw);
         s.places_for = (n, hidden);
     }

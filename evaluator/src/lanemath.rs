@@ -418,9 +418,8 @@ impl LaneMath for Avx512Fast {
 
     #[inline(always)]
     fn add(a: Lanes, b: Lanes) -> Lanes {
-        use std::arch::x86_64::*;
-        // SAFETY: as above.
-        unsafe { avx512::store(_mm512_add_ps(avx512::load(a), avx512::load(b))) }
+        // One correctly rounded add either way.
+        ExactAvx512::add(a, b)
     }
 
     #[inline(always)]
@@ -645,12 +644,8 @@ impl LaneMath for Avx2Fast {
 
     #[inline(always)]
     fn add(a: Lanes, b: Lanes) -> Lanes {
-        use std::arch::x86_64::*;
-        // SAFETY: as above.
-        unsafe {
-            let (a, b) = (avx2::load(a), avx2::load(b));
-            avx2::store([_mm256_add_ps(a[0], b[0]), _mm256_add_ps(a[1], b[1])])
-        }
+        // One correctly rounded add either way.
+        ExactAvx2::add(a, b)
     }
 
     #[inline(always)]
