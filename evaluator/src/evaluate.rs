@@ -4,7 +4,7 @@
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 use crate::kernel::{Kernel, LANES, LaneRollout};
-use crate::reward::{PoiView, RewardEngine, counted_states};
+use crate::reward::{LaneScorer, PoiView, RewardEngine, counted_states};
 use crate::rollout::Rollout;
 use crate::trajectory::Trajectory;
 use crate::world::World;
@@ -89,6 +89,8 @@ pub struct Evaluator {
     rollout: Rollout,
     lanes: LaneRollout,
     rewards: RewardEngine,
+    /// The lane path of the rewards, for the settings it handles ([`LaneScorer::handles`]).
+    lane_rewards: LaneScorer,
     trajectory: Trajectory,
 }
 
@@ -105,6 +107,7 @@ impl Evaluator {
             rollout: Rollout::new(),
             lanes: LaneRollout::new(),
             rewards: RewardEngine::new(),
+            lane_rewards: LaneScorer::new(),
         }
     }
 
@@ -205,22 +208,29 @@ impl Evaluator {
         }
         let n_counted = counted_states(&self.domain.reward, self.domain.n_states()).len();
         let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
+        let params = &self.domain.reward;
+        // Scored in the lanes straight from the trajectories where the lane path handles the
+        // setting; otherwise from each lane's observation list. The same bits either way.
+        let in_lanes = LaneScorer::handles(params);
         let mut teams = 0;
         for (g, (weights, agents)) in batch.weights.chunks(LANES * team_len).zip(out.chunks_mut(LANES * n)).enumerate()
         {
             teams = weights.len() / team_len;
-            self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
-            for (lane, team_out) in agents.chunks_exact_mut(n).enumerate() {
-                self.rewards.score_observed(
-                    pois,
-                    n_counted,
-                    self.lanes.observed(lane),
-                    &self.world.rover_types,
-                    &self.domain.reward,
-                    batch.kind,
-                    team_out,
-                );
-                if let Some(trajectories) = record.as_deref_mut() {
+            if in_lanes {
+                self.lanes.run_trajectories(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
+                let (xs, ys) = self.lanes.positions();
+                let wide = self.kernel != Kernel::Baseline;
+                self.lane_rewards.score(wide, pois, xs, ys, n, params, batch.kind, teams, agents);
+            } else {
+                self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
+                for (lane, team_out) in agents.chunks_exact_mut(n).enumerate() {
+                    let observed = self.lanes.observed(lane);
+                    let types = &self.world.rover_types;
+                    self.rewards.score_observed(pois, n_counted, observed, types, params, batch.kind, team_out);
+                }
+            }
+            if let Some(trajectories) = record.as_deref_mut() {
+                for lane in 0..teams {
                     self.lanes.trajectory(lane, &mut trajectories[g * LANES + lane]);
                 }
             }

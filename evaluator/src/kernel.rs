@@ -92,7 +92,7 @@ fn has_avx2() -> bool {
 }
 
 #[cfg(target_arch = "x86_64")]
-fn has_avx512() -> bool {
+pub(crate) fn has_avx512() -> bool {
     std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("avx512vl")
         && std::arch::is_x86_feature_detected!("avx512dq")
@@ -133,8 +133,9 @@ impl LaneRollout {
         LaneRollout::default()
     }
 
-    /// Rolls out `teams <= LANES` teams (`weights` is `teams x n_rovers x n_weights`).
-    /// `kernel` must be a lane kernel this CPU runs.
+    /// Rolls out `teams <= LANES` teams (`weights` is `teams x n_rovers x n_weights`) and
+    /// lists each lane's observations ([`LaneRollout::observed`]). `kernel` must be a lane
+    /// kernel this CPU runs.
     pub fn run(
         &mut self,
         kernel: Kernel,
@@ -144,23 +145,60 @@ impl LaneRollout {
         teams: usize,
         failed: &[bool],
     ) {
+        self.roll(kernel, domain, world, weights, teams, failed, true);
+    }
+
+    /// [`LaneRollout::run`] without the observation lists, for a caller that reads the
+    /// trajectories itself ([`LaneRollout::positions`]).
+    pub fn run_trajectories(
+        &mut self,
+        kernel: Kernel,
+        domain: &Domain,
+        world: &World,
+        weights: &[f32],
+        teams: usize,
+        failed: &[bool],
+    ) {
+        self.roll(kernel, domain, world, weights, teams, failed, false);
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn roll(
+        &mut self,
+        kernel: Kernel,
+        domain: &Domain,
+        world: &World,
+        weights: &[f32],
+        teams: usize,
+        failed: &[bool],
+        observe: bool,
+    ) {
         assert!(teams <= LANES && kernel != Kernel::Scalar && kernel.available());
+        let s = self;
         match kernel {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `kernel.available()` checked that the CPU has AVX-512F/VL/DQ, AVX2, FMA.
-            Kernel::Avx512 => unsafe { run_fast_avx512(self, domain, world, weights, teams, failed) },
+            Kernel::Avx512 => unsafe { run_fast_avx512(s, domain, world, weights, teams, failed, observe) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `kernel.available()` checked that the CPU has AVX2 and FMA.
-            Kernel::Avx2 => unsafe { run_fast_avx2(self, domain, world, weights, teams, failed) },
+            Kernel::Avx2 => unsafe { run_fast_avx2(s, domain, world, weights, teams, failed, observe) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: checked just before each call.
             Kernel::Portable if has_avx512() => unsafe {
-                run_exact_avx512(self, domain, world, weights, teams, failed)
+                run_exact_avx512(s, domain, world, weights, teams, failed, observe)
             },
             #[cfg(target_arch = "x86_64")]
-            Kernel::Portable if has_avx2() => unsafe { run_exact_avx2(self, domain, world, weights, teams, failed) },
-            _ => run_lanes::<Exact>(self, domain, world, weights, teams, failed),
+            Kernel::Portable if has_avx2() => unsafe {
+                run_exact_avx2(s, domain, world, weights, teams, failed, observe)
+            },
+            _ => run_lanes::<Exact>(s, domain, world, weights, teams, failed, observe),
         }
+    }
+
+    /// The positions of the last run: `(x, y)`, `(T + 1) x n_rovers` lane rows (state-major),
+    /// lane `l` = team `l`.
+    pub fn positions(&self) -> (&[Lanes], &[Lanes]) {
+        (&self.traj_x, &self.traj_y)
     }
 
     /// The observations of lane (team) `lane` of the last run: the same list, bit for bit,
@@ -195,8 +233,9 @@ macro_rules! entry {
             weights: &[f32],
             teams: usize,
             failed: &[bool],
+            observe: bool,
         ) {
-            run_lanes::<$math>(s, domain, world, weights, teams, failed)
+            run_lanes::<$math>(s, domain, world, weights, teams, failed, observe)
         }
     };
 }
@@ -215,6 +254,7 @@ fn run_lanes<M: LaneMath>(
     weights: &[f32],
     teams: usize,
     failed: &[bool],
+    observe_too: bool,
 ) {
     let n = world.n_rovers();
     let nw = domain.n_weights();
@@ -258,7 +298,12 @@ fn run_lanes<M: LaneMath>(
         s.traj_x[t * n..(t + 1) * n].copy_from_slice(&s.x);
         s.traj_y[t * n..(t + 1) * n].copy_from_slice(&s.y);
     }
-    observe::<M>(s, world, &domain.reward, teams);
+    if observe_too {
+        observe::<M>(s, world, &domain.reward, teams);
+    } else {
+        // No stale lists from an earlier run.
+        s.observed.iter_mut().for_each(Vec::clear);
+    }
 }
 
 /// The lane row of every weight of a team: rover by rover, each rover's `W1 [H][8]` block

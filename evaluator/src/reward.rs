@@ -26,7 +26,10 @@ use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardPara
 
 use crate::trajectory::Trajectory;
 
+mod lanes;
 mod one_type;
+
+pub use lanes::LaneScorer;
 
 /// POIs as parallel slices.
 #[derive(Clone, Copy, Debug)]

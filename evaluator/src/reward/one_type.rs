@@ -25,7 +25,8 @@ pub(super) const MAX_REQUIREMENT: usize = 9;
 /// `need` terms summed for the rover of rank `r` with `n` copies of it added: the closest up
 /// to the rover itself, then `min(n, need - 1 - r)` copies at its distance, then the next
 /// ones. Ranks and copy counts past `need - 1` are never asked for.
-const COPY_ORDER: [[[[u8; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT] = copy_order();
+pub(super) const COPY_ORDER: [[[[u8; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT] =
+    copy_order();
 
 const fn copy_order() -> [[[[u8; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT] {
     let mut table = [[[[0u8; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT]; MAX_REQUIREMENT];
@@ -155,22 +156,15 @@ impl OneType {
         out: &mut [AgentOutcome],
     ) {
         let n_rovers = out.len() as u32;
+        let n_pois = pois.len();
         for (i, agent) in out.iter_mut().enumerate() {
-            *agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
-            if kind == RewardKind::G || !self.observes[i] {
-                // A rover that never observes a POI changes no counterfactual: D = 0 and
-                // every D++^n = 0, so Algorithm 3 returns D with c_i = 0.
-                continue;
+            let observes = kind != RewardKind::G && self.observes[i];
+            if observes {
+                self.rover::<NEED>(i, pois, params, kind);
             }
-            let (d, dpp) = self.rover::<NEED>(i, g, pois, params, kind, n_rovers);
-            agent.d = d;
-            agent.g_computed = 2;
-            if let Some((dpp, c, computed)) = dpp {
-                agent.dpp = dpp;
-                agent.c = c;
-                agent.g_calls = kind.logical_g_calls(c);
-                agent.g_computed += computed;
-            }
+            let values = &self.variant_poi;
+            let total = |v: usize| -> f32 { values[v * n_pois..(v + 1) * n_pois].iter().sum() };
+            *agent = outcome(kind, g, observes, n_rovers, NEED as u32 - 1, total);
         }
     }
 
@@ -338,16 +332,9 @@ impl OneType {
         }
     }
 
-    /// D and, for [`RewardKind::Dpp`], Algorithm 3 for rover `i`: `(D, (D++, c_i, G computed))`.
-    fn rover<const NEED: usize>(
-        &mut self,
-        i: usize,
-        g: f32,
-        pois: PoiView<'_>,
-        params: &RewardParams,
-        kind: RewardKind,
-        n_rovers: u32,
-    ) -> (f32, Option<(f32, u32, u32)>) {
+    /// Rover `i`'s changed teams' POI values into `variant_poi` (variant-major): variant 0
+    /// removes the rover, variant `n` adds `n` copies of it (for [`RewardKind::Dpp`]).
+    fn rover<const NEED: usize>(&mut self, i: usize, pois: PoiView<'_>, params: &RewardParams, kind: RewardKind) {
         let n_states = self.n_states;
         let n_pois = pois.len();
         let cap = NEED - 1;
@@ -401,39 +388,68 @@ impl OneType {
             }
         }
         self.run_values = run_values;
-        let total = |v: usize| -> f32 { poi_values[v * n_pois..(v + 1) * n_pois].iter().sum() };
-        let d = g - total(0);
-        let dpp = (kind == RewardKind::Dpp).then(|| {
-            if n_rovers == 1 {
-                return (d, 0, 0);
-            }
-            // G with n copies added, n >= 1: saturated at `cap` copies (0 copies is G).
-            // With no copy that can matter (req = 1), the general path's counterfactual with 0
-            // copies re-adds the real values in the real order: G itself, bit for bit.
-            let with_copies = |n: u32| if cap == 0 { g } else { total(n.min(cap as u32) as usize) };
-            let full = n_rovers - 1;
-            let full_value = (with_copies(full) - g) / full as f32;
-            if full_value <= d {
-                return (d, 0, 1);
-            }
-            let mut c = 0u32;
-            let result = loop {
-                c += 1;
-                let value = (with_copies(c) - g) / c as f32;
-                if value > d {
-                    break value;
-                }
-                if c == full {
-                    break d;
-                }
-            };
-            // Distinct saturated copy counts asked for: min(full, cap), then min(n, cap) for
-            // n = 1..=c (nondecreasing, so min(c, cap) distinct values when cap >= 1).
-            let swept = c.min(cap as u32);
-            let computed = if cap == 0 { 1 } else { swept + u32::from(full.min(cap as u32) > swept) };
-            (result, c, computed)
-        });
         self.variant_poi = poi_values;
-        (d, dpp)
     }
+}
+
+/// Rover `i`'s outcome under `kind` in a team of `n_rovers` with `G(z) = g`, from `total(v)`:
+/// the changed team's `G` with the rover removed (`v = 0`) or with `v = 1..=cap` copies of it
+/// added (more than `cap` copies score as `cap`). A rover that never `observes` a POI changes
+/// no counterfactual: D = 0 and every D++^n = 0, so Algorithm 3 returns D with `c_i = 0`.
+pub(super) fn outcome(
+    kind: RewardKind,
+    g: f32,
+    observes: bool,
+    n_rovers: u32,
+    cap: u32,
+    total: impl Fn(usize) -> f32,
+) -> AgentOutcome {
+    let mut agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
+    if kind == RewardKind::G || !observes {
+        return agent;
+    }
+    let d = g - total(0);
+    agent.d = d;
+    agent.g_computed = 2;
+    if kind != RewardKind::Dpp {
+        return agent;
+    }
+    let (dpp, c, computed) = algorithm3(g, d, n_rovers, cap, total);
+    agent.dpp = dpp;
+    agent.c = c;
+    agent.g_calls = kind.logical_g_calls(c);
+    agent.g_computed += computed;
+    agent
+}
+
+/// Algorithm 3 (SPEC 3) for a rover with `D = d`: `(D++, c_i, G computed)`.
+fn algorithm3(g: f32, d: f32, n_rovers: u32, cap: u32, total: impl Fn(usize) -> f32) -> (f32, u32, u32) {
+    if n_rovers == 1 {
+        return (d, 0, 0);
+    }
+    // G with n copies added, n >= 1: saturated at `cap` copies (0 copies is G).
+    // With no copy that can matter (req = 1), the general path's counterfactual with 0
+    // copies re-adds the real values in the real order: G itself, bit for bit.
+    let with_copies = |n: u32| if cap == 0 { g } else { total(n.min(cap) as usize) };
+    let full = n_rovers - 1;
+    let full_value = (with_copies(full) - g) / full as f32;
+    if full_value <= d {
+        return (d, 0, 1);
+    }
+    let mut c = 0u32;
+    let result = loop {
+        c += 1;
+        let value = (with_copies(c) - g) / c as f32;
+        if value > d {
+            break value;
+        }
+        if c == full {
+            break d;
+        }
+    };
+    // Distinct saturated copy counts asked for: min(full, cap), then min(n, cap) for
+    // n = 1..=c (nondecreasing, so min(c, cap) distinct values when cap >= 1).
+    let swept = c.min(cap);
+    let computed = if cap == 0 { 1 } else { swept + u32::from(full.min(cap) > swept) };
+    (result, c, computed)
 }

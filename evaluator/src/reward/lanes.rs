@@ -1,0 +1,445 @@
+//! The lane path of the reward engine: G, D and D++ of up to [`LANES`] teams at once, one team
+//! per SIMD lane, straight from the lane kernel's trajectories (no observation lists).
+//!
+//! It computes what the one-type path ([`super::one_type`]) computes, with the same correctly
+//! rounded operations on the same numbers in the same order, so the same bits (the property
+//! tests compare the two): per (POI, state), each lane's `req + 1` closest observers (`req`
+//! for G) by an insertion network of compares and selects (stable: equal distances keep the rovers'
+//! order, as [`super::insert_sorted`] does); the block's value and, per rank below `req`, the
+//! value with that rover removed and with `n` copies of it added (they depend on the rank
+//! alone); then, per rover, the maximum over the states of the value its change gives
+//! (`max` is exact, so its order does not matter). A (POI, state) where no lane has an
+//! observer changes nothing and is skipped after the distance test.
+//!
+//! It handles one type, a requirement up to [`MAX_REQUIREMENT`] and time aggregation `Max`
+//! (the thesis's); [`LaneScorer::handles`] says when, and other settings take the list path.
+
+// Index loops over `0..LANES` are the shape the vectoriser turns into SIMD.
+#![allow(clippy::needless_range_loop)]
+
+use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardParams, TimeAggregation};
+
+use super::one_type::{COPY_ORDER, MAX_REQUIREMENT, outcome};
+use super::{PoiView, counted_states, radius_threshold};
+use crate::lanemath::{Exact, LANES, LaneMath, Lanes};
+#[cfg(target_arch = "x86_64")]
+use crate::lanemath::{ExactAvx2, ExactAvx512};
+
+const ZERO: Lanes = [0.0; LANES];
+const FAR: Lanes = [f32::INFINITY; LANES];
+/// The rover index of an empty slot: no rover has it.
+const NOBODY: [u32; LANES] = [u32::MAX; LANES];
+
+/// Reusable state of the lane path; steady state allocates nothing.
+#[derive(Clone, Debug, Default)]
+pub struct LaneScorer {
+    /// `(radius, radius_threshold(radius))` of the last call.
+    threshold: (f32, f32),
+    /// Per rover, of the POI at hand: the maximum real value over the states where the rover
+    /// is not one of the `req` closest (the states its change leaves alone).
+    untouched: Vec<Lanes>,
+    /// Per rover and variant, of the POI at hand: the maximum changed value over the states
+    /// where it is one of the `req` closest.
+    touched: Vec<Lanes>,
+    /// Per rover and variant: the changed team's `G`, summed POI by POI.
+    totals: Vec<Lanes>,
+    /// Per rover: the lanes where it observes some POI at some counted state.
+    observes: Vec<u32>,
+    /// Of the (POI, state) at hand: the rovers some lane has within the radius.
+    candidates: Vec<u32>,
+    is_candidate: Vec<bool>,
+    /// Of the (POI, state) at hand: each rover's squared distances and radius mask.
+    d2: Vec<Lanes>,
+    masks: Vec<u32>,
+}
+
+impl LaneScorer {
+    pub fn new() -> LaneScorer {
+        LaneScorer::default()
+    }
+
+    /// Whether this path scores `params`: one type, a requirement in `1..=MAX_REQUIREMENT`,
+    /// time aggregation `Max`.
+    pub fn handles(params: &RewardParams) -> bool {
+        params.requirements.len() == 1
+            && (1..=MAX_REQUIREMENT as u32).contains(&params.requirements[0])
+            && params.time_aggregation == TimeAggregation::Max
+    }
+
+    /// Scores the first `teams` lanes of the trajectories `xs`, `ys` (`(T + 1) x n_rovers`
+    /// lane rows, as the lane kernel records them) into `out` (`teams x n_rovers`), as
+    /// [`super::RewardEngine::score`] scores each team's trajectory, bit for bit. `wide`
+    /// lets it use the widest vectors this CPU has (the same bits either way).
+    #[allow(clippy::too_many_arguments)]
+    pub fn score(
+        &mut self,
+        wide: bool,
+        pois: PoiView<'_>,
+        xs: &[Lanes],
+        ys: &[Lanes],
+        n_rovers: usize,
+        params: &RewardParams,
+        kind: RewardKind,
+        teams: usize,
+        out: &mut [AgentOutcome],
+    ) {
+        assert!(Self::handles(params), "LaneScorer::score: a setting the lane path does not handle");
+        assert!(teams <= LANES && out.len() == teams * n_rovers && xs.len() == ys.len());
+        assert!(n_rovers > 0 && xs.len().is_multiple_of(n_rovers));
+        if self.threshold.0 != params.observation_radius || self.threshold == (0.0, 0.0) {
+            self.threshold = (params.observation_radius, radius_threshold(params.observation_radius));
+        }
+        #[cfg(target_arch = "x86_64")]
+        if wide && crate::kernel::has_avx512() {
+            // SAFETY: the CPU has AVX-512F/VL/DQ and AVX2 (checked just above).
+            return unsafe { score_avx512(self, pois, xs, ys, n_rovers, params, kind, teams, out) };
+        } else if wide && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { score_avx2(self, pois, xs, ys, n_rovers, params, kind, teams, out) };
+        }
+        let _ = wide;
+        score_by_need::<Exact>(self, pois, xs, ys, n_rovers, params, kind, teams, out)
+    }
+}
+
+/// Entry points: the generic body compiled with each feature set.
+macro_rules! entry {
+    ($name:ident, $math:ty, $features:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn $name(
+            s: &mut LaneScorer,
+            pois: PoiView<'_>,
+            xs: &[Lanes],
+            ys: &[Lanes],
+            n_rovers: usize,
+            params: &RewardParams,
+            kind: RewardKind,
+            teams: usize,
+            out: &mut [AgentOutcome],
+        ) {
+            score_by_need::<$math>(s, pois, xs, ys, n_rovers, params, kind, teams, out)
+        }
+    };
+}
+
+entry!(score_avx512, ExactAvx512, "avx512f,avx512vl,avx512dq,avx2");
+entry!(score_avx2, ExactAvx2, "avx2");
+
+/// One copy of the body per requirement and reward kind: the loops over the closest observers
+/// and the variants then have constant trip counts (unrolled into lane code), and G keeps only
+/// the `req` closest.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn score_by_need<M: LaneMath>(
+    s: &mut LaneScorer,
+    pois: PoiView<'_>,
+    xs: &[Lanes],
+    ys: &[Lanes],
+    n: usize,
+    params: &RewardParams,
+    kind: RewardKind,
+    teams: usize,
+    out: &mut [AgentOutcome],
+) {
+    macro_rules! by_need {
+        ($(($need:literal, $slots:literal)),*) => {
+            match (params.requirements[0], kind) {
+                $(
+                    ($need, RewardKind::G) => score_lanes::<M, $need, $need, 1>(s, pois, xs, ys, n, params, kind, teams, out),
+                    ($need, RewardKind::D) => score_lanes::<M, $need, $slots, 1>(s, pois, xs, ys, n, params, kind, teams, out),
+                    ($need, RewardKind::Dpp) => score_lanes::<M, $need, $slots, $need>(s, pois, xs, ys, n, params, kind, teams, out),
+                )*
+                _ => unreachable!("LaneScorer::handles checked the requirement"),
+            }
+        };
+    }
+    const _: () = assert!(MAX_REQUIREMENT == 9);
+    by_need!((1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 7), (7, 8), (8, 9), (9, 10))
+}
+
+// Lane masks are `0` or all ones and select with `&` and `|` ([`pick`]): the vectoriser kept
+// them in vector registers (`bool` lanes it did not).
+
+/// The lane mask of `b`.
+#[inline(always)]
+fn mask(b: bool) -> u32 {
+    0u32.wrapping_sub(u32::from(b))
+}
+
+/// `a` where `m` is all ones, `b` where it is 0.
+#[inline(always)]
+fn pick(m: u32, a: f32, b: f32) -> f32 {
+    f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
+}
+
+/// Inserts rover `j` at distances `d` into each lane's ascending `top` (and its rovers `who`):
+/// slot `k` takes the one below it where `d` is closer than that one, `d` where `d` is closer
+/// than slot `k` alone, and stays otherwise; strictly closer, so an equal distance stays
+/// behind the earlier rovers (arrival order, as [`super::insert_sorted`]). Each slot's new
+/// value from the old ones, from the top down: no value carried from slot to slot. (The
+/// carried form, a swap down the slots, was vectorised wrongly by rustc 1.95 / LLVM 22 at
+/// `opt-level = 2` for AVX2: the carried rover was lost.)
+#[inline(always)]
+fn insert<const S: usize>(top: &mut [Lanes; S], who: &mut [[u32; LANES]; S], d: &Lanes, j: u32) {
+    let mut closer = [[0u32; LANES]; S];
+    for (closer, slot) in closer.iter_mut().zip(top.iter()) {
+        for l in 0..LANES {
+            closer[l] = mask(d[l] < slot[l]);
+        }
+    }
+    for k in (0..S).rev() {
+        let (mut slot, mut slot_id) = (top[k], who[k]);
+        for l in 0..LANES {
+            let here = closer[k][l];
+            slot[l] = pick(here, d[l], slot[l]);
+            slot_id[l] = (j & here) | (slot_id[l] & !here);
+            if k > 0 {
+                // Closer than the one below too: that one moves up.
+                let shift = closer[k - 1][l];
+                slot[l] = pick(shift, top[k - 1][l], slot[l]);
+                slot_id[l] = (who[k - 1][l] & shift) | (slot_id[l] & !shift);
+            }
+        }
+        (top[k], who[k]) = (slot, slot_id);
+    }
+}
+
+/// Every rover's squared distance to `(px, py)` into `d2` and the lanes (of `valid`) where
+/// it is within the radius into `masks`; returns the union of the masks. (The shape of the
+/// kernel's observation pass: written straight into `d2`, or through `norm2`, the lane loop
+/// was compiled worse for some instantiations.)
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn distances<M: LaneMath>(
+    xs: &[Lanes],
+    ys: &[Lanes],
+    px: f32,
+    py: f32,
+    threshold: f32,
+    valid: u32,
+    d2: &mut [Lanes],
+    masks: &mut [u32],
+) -> u32 {
+    let mut any = 0u32;
+    for (((x, y), d2), mask) in xs.iter().zip(ys).zip(d2.iter_mut()).zip(masks.iter_mut()) {
+        let mut v = ZERO;
+        for l in 0..LANES {
+            let (dx, dy) = (x[l] - px, y[l] - py);
+            v[l] = dx * dx + dy * dy;
+        }
+        *d2 = v;
+        *mask = M::below(v, threshold) & valid;
+        any |= *mask;
+    }
+    any
+}
+
+/// `sum += row`, lane by lane.
+#[inline(always)]
+fn add_row(sum: &mut Lanes, row: &Lanes) {
+    let mut v = *sum;
+    for l in 0..LANES {
+        v[l] += row[l];
+    }
+    *sum = v;
+}
+
+/// A block's value from its distance sum, `V / (sum / scale)`, in the lanes with at least
+/// `enough` observers; 0 elsewhere.
+#[inline(always)]
+fn block_values(value: f32, scale: f32, sum: &Lanes, count: &[u32; LANES], enough: u32) -> Lanes {
+    let mut out = ZERO;
+    for l in 0..LANES {
+        let v = value / (sum[l] / scale);
+        out[l] = if count[l] >= enough { v } else { 0.0 };
+    }
+    out
+}
+
+/// The body: `NEED` observers needed, `S` slots per lane (`NEED` for G; `NEED + 1` for D and
+/// D++, whose removed values need the next closest), `V` variants per rover (1: removed, for
+/// D; `NEED`: removed and `1..NEED` copies, for D++).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
+    s: &mut LaneScorer,
+    pois: PoiView<'_>,
+    xs: &[Lanes],
+    ys: &[Lanes],
+    n: usize,
+    params: &RewardParams,
+    kind: RewardKind,
+    teams: usize,
+    out: &mut [AgentOutcome],
+) {
+    const { assert!((S == NEED + 1 || S == NEED) && (V == 1 || V == NEED)) };
+    debug_assert!(kind == RewardKind::G || S == NEED + 1);
+    let states = counted_states(params, xs.len() / n);
+    let threshold = s.threshold.1;
+    let d_min = params.min_distance;
+    // `V / mean = V / (sum / total)`; `V / sum` as `V / (sum / 1)`, the same bits.
+    let scale = match params.distance_aggregation {
+        DistanceAggregation::Mean => params.total_required() as f32,
+        DistanceAggregation::Sum => 1.0,
+    };
+    let counterfactuals = kind != RewardKind::G;
+    let valid = if teams == LANES { u32::MAX } else { (1u32 << teams) - 1 };
+    let LaneScorer { untouched, touched, totals, observes, candidates, is_candidate, d2, masks, .. } = s;
+    d2.resize(n, ZERO);
+    masks.resize(n, 0);
+    let (d2, masks) = (&mut d2[..n], &mut masks[..n]);
+    totals.clear();
+    totals.resize(n * V, ZERO);
+    observes.clear();
+    observes.resize(n, 0);
+    untouched.resize(n, ZERO);
+    touched.resize(n * V, ZERO);
+    is_candidate.clear();
+    is_candidate.resize(n, false);
+    let (untouched, touched) = (&mut untouched[..n], &mut touched[..n * V]);
+    let mut g = ZERO;
+    for ((&px, &py), &value) in pois.x.iter().zip(pois.y).zip(pois.value) {
+        // The real team's time aggregate of this POI.
+        let mut best = ZERO;
+        if counterfactuals {
+            untouched.fill(ZERO);
+            touched.fill(ZERO);
+        }
+        for t in states.clone() {
+            let (x, y) = (&xs[t * n..(t + 1) * n], &ys[t * n..(t + 1) * n]);
+            // Each lane's `NEED + 1` closest observers, ascending (clamped distances), and
+            // how many observers it has.
+            let mut top = [FAR; S];
+            let mut who = [NOBODY; S];
+            let mut count = [0u32; LANES];
+            candidates.clear();
+            if distances::<M>(x, y, px, py, threshold, valid, d2, masks) == 0 {
+                // No lane has an observer: every value here is 0, which changes no maximum.
+                continue;
+            }
+            for (j, (d2, &inside)) in d2.iter().zip(masks.iter()).enumerate() {
+                if inside == 0 {
+                    continue;
+                }
+                observes[j] |= inside;
+                candidates.push(j as u32);
+                // The rover's clamped distance where it observes, infinity elsewhere (it then
+                // changes no slot).
+                let mut d = ZERO;
+                for l in 0..LANES {
+                    let seen = d2[l] < threshold;
+                    let distance = d2[l].sqrt();
+                    let clamped = if distance < d_min { d_min } else { distance };
+                    d[l] = if seen { clamped } else { f32::INFINITY };
+                    count[l] += u32::from(seen);
+                }
+                insert::<S>(&mut top, &mut who, &d, j as u32);
+            }
+            let mut sum = ZERO;
+            for row in &top[..NEED] {
+                add_row(&mut sum, row);
+            }
+            let base = block_values(value, scale, &sum, &count, NEED as u32);
+            for l in 0..LANES {
+                best[l] = if base[l] > best[l] { base[l] } else { best[l] };
+            }
+            if !counterfactuals {
+                continue;
+            }
+            // The values with the rover of rank `r` removed (`var[r][0]`) and with `m` copies
+            // of it added (`var[r][m]`), as the one-type path's `variants` sums them (it adds
+            // `+0.0` for the skipped position, which leaves a non-negative sum's bits alone);
+            // the copies' positions come from `COPY_ORDER`. Ranks no lane has are never read.
+            // Whole rows are summed (lanes innermost): with the row chosen per lane, the
+            // vectoriser made gathers of it.
+            let ranks = count[..teams].iter().copied().max().unwrap_or(0) as usize;
+            let mut var = [[ZERO; V]; NEED];
+            for (r, var) in var.iter_mut().enumerate().take(ranks) {
+                let mut sum = ZERO;
+                for (k, row) in top.iter().enumerate() {
+                    if k != r {
+                        add_row(&mut sum, row);
+                    }
+                }
+                var[0] = block_values(value, scale, &sum, &count, NEED as u32 + 1);
+                for m in 1..V {
+                    let mut sum = ZERO;
+                    for &at in &COPY_ORDER[NEED - 1][r][m][..NEED] {
+                        add_row(&mut sum, &top[at as usize]);
+                    }
+                    var[m] = block_values(value, scale, &sum, &count, (NEED - m) as u32);
+                }
+            }
+            // Each candidate: in the lanes where it ranks below `NEED`, its variants' values;
+            // elsewhere the real value, which its change leaves alone.
+            for &i in candidates.iter() {
+                let i = i as usize;
+                is_candidate[i] = true;
+                let mut values = [ZERO; V];
+                let mut ranked = [0u32; LANES];
+                for r in 0..NEED.min(ranks) {
+                    let ids = &who[r];
+                    let mut here = [0u32; LANES];
+                    for l in 0..LANES {
+                        here[l] = mask(ids[l] == i as u32);
+                        ranked[l] |= here[l];
+                    }
+                    for (values, var) in values.iter_mut().zip(&var[r]) {
+                        for l in 0..LANES {
+                            values[l] = pick(here[l], var[l], values[l]);
+                        }
+                    }
+                }
+                let mut kept = untouched[i];
+                for l in 0..LANES {
+                    let v = pick(ranked[l], 0.0, base[l]);
+                    kept[l] = if v > kept[l] { v } else { kept[l] };
+                }
+                untouched[i] = kept;
+                for (acc, values) in touched[i * V..(i + 1) * V].iter_mut().zip(&values) {
+                    let mut a = *acc;
+                    for l in 0..LANES {
+                        a[l] = if values[l] > a[l] { values[l] } else { a[l] };
+                    }
+                    *acc = a;
+                }
+            }
+            for (kept, candidate) in untouched.iter_mut().zip(is_candidate.iter_mut()) {
+                if *candidate {
+                    *candidate = false;
+                    continue;
+                }
+                let mut k = *kept;
+                for l in 0..LANES {
+                    k[l] = if base[l] > k[l] { base[l] } else { k[l] };
+                }
+                *kept = k;
+            }
+        }
+        for l in 0..LANES {
+            g[l] += best[l];
+        }
+        if counterfactuals {
+            // The POI's changed value per rover and variant: the larger of the two maxima
+            // (a rover that never ranks here keeps the real aggregate, `untouched`).
+            for (i, kept) in untouched.iter().enumerate() {
+                for (total, changed) in totals[i * V..(i + 1) * V].iter_mut().zip(&touched[i * V..(i + 1) * V]) {
+                    let mut sum = *total;
+                    for l in 0..LANES {
+                        sum[l] += if changed[l] > kept[l] { changed[l] } else { kept[l] };
+                    }
+                    *total = sum;
+                }
+            }
+        }
+    }
+    let cap = NEED as u32 - 1;
+    for (l, team) in out.chunks_exact_mut(n).enumerate() {
+        for (i, agent) in team.iter_mut().enumerate() {
+            let observes = observes[i] >> l & 1 == 1;
+            *agent = outcome(kind, g[l], observes, n as u32, cap, |v| totals[i * V + v][l]);
+        }
+    }
+}
