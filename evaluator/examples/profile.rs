@@ -1,6 +1,9 @@
 //! A fixed amount of work for instruction-count profiling: `batches` batches of 30 random
 //! teams of the standard setting (12 rovers, 10 POIs, coupling 3; or, with `heterogeneous`,
-//! the fig5.9 setting), one reward kind, one kernel. Counts, unlike times, repeat on a noisy machine:
+//! the fig5.9 setting), one reward kind, one kernel; weights spread uniformly in about
+//! `[-2, 2]`, or with `normal` drawn `N(0, 1)` as `stepstone bench` draws them (rovers then
+//! stay closer together: more observers per POI). Counts, unlike times, repeat on a noisy
+//! machine:
 //!
 //! ```sh
 //! cargo build --release -p stepstone-evaluator --example profile
@@ -10,7 +13,10 @@
 
 #![allow(clippy::print_stdout)]
 
+use rand::RngExt;
+use rand_distr::StandardNormal;
 use stepstone_evaluator::{Batch, Evaluator, Kernel};
+use stepstone_shared::rng::{Stream, stream_rng};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -23,26 +29,36 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         other => return Err(format!("unknown reward kind {other:?} (g, d, dpp)").into()),
     };
     let batches: usize = args.get(2).map_or(Ok(100), |b| b.parse())?;
-    // `heterogeneous` as a fourth argument: the fig5.9 setting (9 rovers of 3 types, 15 POIs,
-    // requirements [1, 1, 3]), which takes the reward engine's general path.
-    let text = match args.get(3).map(String::as_str) {
-        None => "rovers = [12]\npois = 10\ncoupling = 3",
-        Some("heterogeneous") => "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 3]",
-        Some(other) => return Err(format!("unknown setting {other:?} (heterogeneous)").into()),
-    };
+    // Then any of: `heterogeneous`, the fig5.9 setting (9 rovers of 3 types, 15 POIs,
+    // requirements [1, 1, 3]), which takes the reward engine's general path; `normal`.
+    let mut text = "rovers = [12]\npois = 10\ncoupling = 3";
+    let mut normal = false;
+    for word in args.iter().skip(3) {
+        match word.as_str() {
+            "heterogeneous" => text = "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 3]",
+            "normal" => normal = true,
+            other => return Err(format!("unknown option {other:?} (heterogeneous, normal)").into()),
+        }
+    }
     let domain = Domain::from_toml(text)?;
     let mut evaluator = Evaluator::for_seed(&domain, 1).with_kernel(kernel).ok_or("kernel does not run here")?;
     let teams = 30;
-    // A cheap deterministic spread of weights in about [-2, 2].
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let weights: Vec<f32> = (0..teams * evaluator.team_len())
-        .map(|_| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 22) as f32 - 2.0
-        })
-        .collect();
+    let len = teams * evaluator.team_len();
+    let weights: Vec<f32> = if normal {
+        let mut rng = stream_rng(1, Stream::Init, 0);
+        (0..len).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+    } else {
+        // A cheap deterministic spread of weights in about [-2, 2].
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        (0..len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 40) as f32 / (1u64 << 22) as f32 - 2.0
+            })
+            .collect()
+    };
     let failed = vec![false; domain.n_rovers()];
     let batch = Batch { weights: &weights, failed: &failed, kind };
     let mut out = vec![AgentOutcome::default(); teams * domain.n_rovers()];

@@ -337,13 +337,18 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
                 }
                 insert::<S>(&mut top, &mut who, &d, j as u32);
             }
-            let mut sum = ZERO;
-            for row in &top[..NEED] {
-                add_row(&mut sum, row);
-            }
-            let base = block_values(value, scale, &sum, &count, NEED as u32);
-            for l in 0..LANES {
-                best[l] = if base[l] > best[l] { base[l] } else { best[l] };
+            // The most observers any lane has: a value that needs more is 0 in every lane.
+            let most = count[..teams].iter().copied().max().unwrap_or(0) as usize;
+            let mut base = ZERO;
+            if most >= NEED {
+                let mut sum = ZERO;
+                for row in &top[..NEED] {
+                    add_row(&mut sum, row);
+                }
+                base = block_values(value, scale, &sum, &count, NEED as u32);
+                for l in 0..LANES {
+                    best[l] = if base[l] > best[l] { base[l] } else { best[l] };
+                }
             }
             if !counterfactuals {
                 continue;
@@ -354,9 +359,8 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
             // the copies' positions come from `COPY_ORDER`. Ranks no lane has are never read.
             // Whole rows are summed (lanes innermost): with the row chosen per lane, the
             // vectoriser made gathers of it.
-            let ranks = count[..teams].iter().copied().max().unwrap_or(0) as usize;
             let mut var = [[ZERO; V]; NEED];
-            for (r, var) in var.iter_mut().enumerate().take(ranks) {
+            for (r, var) in var.iter_mut().enumerate().take(most) {
                 let mut sum = ZERO;
                 for (k, row) in top.iter().enumerate() {
                     if k != r {
@@ -379,7 +383,7 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
                 is_candidate[i] = true;
                 let mut values = [ZERO; V];
                 let mut ranked = [0u32; LANES];
-                for r in 0..NEED.min(ranks) {
+                for r in 0..NEED.min(most) {
                     let ids = &who[r];
                     let mut here = [0u32; LANES];
                     for l in 0..LANES {
