@@ -5,7 +5,7 @@ use std::hint::black_box;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use stepstone_evaluator::kernel::{Kernel, LANES, LaneRollout};
-use stepstone_evaluator::reward::{counted_states, observe};
+use stepstone_evaluator::reward::{LaneScorer, counted_states, observe};
 use stepstone_evaluator::rollout::{Rollout, TeamState, forward, sense};
 use stepstone_evaluator::{Batch, Evaluator, PoiView, RewardEngine, Trajectory, World};
 use stepstone_shared::rng::{Stream, stream_rng};
@@ -79,7 +79,8 @@ fn rewards(c: &mut Criterion) {
             });
         }
         g.finish();
-        // From the observations, as the lane kernel hands them over: the engine alone.
+        // From the observations, as the lane kernel hands them over for the settings the lane
+        // path of the rewards does not take: the engine alone.
         let mut observed = Vec::new();
         observe(pois, &traj, &d.reward, &mut observed);
         let n_counted = counted_states(&d.reward, traj.n_states).len();
@@ -104,6 +105,28 @@ fn rewards(c: &mut Criterion) {
     }
 }
 
+/// The lane path of the rewards: 16 teams scored at once from the lane kernel's trajectories.
+fn lane_rewards(c: &mut Criterion) {
+    let d = domain("coupling = 3");
+    let world = World::generate(&d, 1);
+    let w = weights(LANES * d.n_rovers() * d.n_weights());
+    let failed = vec![false; d.n_rovers()];
+    let mut lanes = LaneRollout::new();
+    lanes.run_trajectories(Kernel::best(), &d, &world, &w, LANES, &failed);
+    let (xs, ys) = lanes.positions();
+    let pois = PoiView { x: &world.poi_x, y: &world.poi_y, value: &world.poi_value };
+    let mut scorer = LaneScorer::new();
+    let mut out = vec![AgentOutcome::default(); LANES * d.n_rovers()];
+    let mut g = c.benchmark_group("reward/lanes/homogeneous");
+    g.throughput(Throughput::Elements(LANES as u64));
+    for kind in RewardKind::ALL {
+        g.bench_function(kind.name(), |b| {
+            b.iter(|| scorer.score(true, pois, black_box(xs), ys, d.n_rovers(), &d.reward, kind, LANES, &mut out))
+        });
+    }
+    g.finish();
+}
+
 fn team(c: &mut Criterion) {
     let d = domain("coupling = 3");
     let mut e = Evaluator::for_seed(&d, 1);
@@ -126,6 +149,6 @@ fn team(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(30).measurement_time(std::time::Duration::from_secs(3)).warm_up_time(std::time::Duration::from_secs(1));
-    targets = rollout, rewards, team
+    targets = rollout, rewards, lane_rewards, team
 }
 criterion_main!(benches);
