@@ -20,7 +20,7 @@ pub use crate::lanemath::LANES;
 #[cfg(target_arch = "x86_64")]
 use crate::lanemath::{Avx2Fast, Avx512Fast, ExactAvx2, ExactAvx512};
 use crate::lanemath::{Exact, LaneMath, Lanes};
-use crate::reward::{Observed, counted_states, radius_threshold};
+use crate::reward::{Observed, counted_states, distances, radius_threshold};
 use crate::rollout::{MIN_TURN_STEP, N_INPUTS, N_OUTPUTS};
 use crate::trajectory::Trajectory;
 use crate::world::World;
@@ -342,19 +342,7 @@ fn observe<M: LaneMath>(s: &mut LaneRollout, world: &World, params: &RewardParam
     for (p, (&px, &py)) in world.poi_x.iter().zip(&world.poi_y).enumerate() {
         for (si, t) in states.clone().enumerate() {
             let (xs, ys) = (&traj_x[t * n..(t + 1) * n], &traj_y[t * n..(t + 1) * n]);
-            let mut any = 0u32;
-            for (((x, y), d2), mask) in xs.iter().zip(ys).zip(d2.iter_mut()).zip(masks.iter_mut()) {
-                // Into a local first: written in place, the lane loop stayed scalar.
-                let mut v = ZERO;
-                for l in 0..LANES {
-                    let (dx, dy) = (x[l] - px, y[l] - py);
-                    v[l] = dx * dx + dy * dy;
-                }
-                *d2 = v;
-                *mask = M::below(v, threshold) & valid;
-                any |= *mask;
-            }
-            if any == 0 {
+            if distances::<M>(xs, ys, px, py, threshold, valid, d2, masks) == 0 {
                 continue;
             }
             for (j, (d2, &mask)) in d2.iter().zip(masks.iter()).enumerate() {

@@ -30,6 +30,7 @@ mod lanes;
 mod one_type;
 
 pub use lanes::LaneScorer;
+pub(crate) use lanes::distances;
 
 /// POIs as parallel slices.
 #[derive(Clone, Copy, Debug)]

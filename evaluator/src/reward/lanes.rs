@@ -206,13 +206,14 @@ fn insert<const S: usize>(top: &mut [Lanes; S], who: &mut [[u32; LANES]; S], d: 
     }
 }
 
-/// Every rover's squared distance to `(px, py)` into `d2` and the lanes (of `valid`) where
-/// it is within the radius into `masks`; returns the union of the masks. (The shape of the
-/// kernel's observation pass: written straight into `d2`, or through `norm2`, the lane loop
-/// was compiled worse for some instantiations.)
+/// Every rover's squared distance to `(px, py)` into `d2` (`dx^2 + dy^2`, the scalar
+/// observation pass's operations) and the lanes (of `valid`) where it is within the radius
+/// (`d2 < threshold`, see [`radius_threshold`]) into `masks`; returns the union of the masks.
+/// Also the lane kernel's observation pass. (Into a local first: written straight into `d2`,
+/// or through `norm2`, the lane loop stayed scalar for some instantiations.)
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn distances<M: LaneMath>(
+pub(crate) fn distances<M: LaneMath>(
     xs: &[Lanes],
     ys: &[Lanes],
     px: f32,
