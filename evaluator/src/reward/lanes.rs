@@ -85,7 +85,7 @@ impl LaneScorer {
     ) {
         assert!(Self::handles(params), "LaneScorer::score: a setting the lane path does not handle");
         assert!(teams <= LANES && out.len() == teams * n_rovers && xs.len() == ys.len());
-        assert!(n_rovers > 0 && xs.len().is_multiple_of(n_rovers));
+        assert!(n_rovers > 0 && !xs.is_empty() && xs.len().is_multiple_of(n_rovers), "whole states of the team");
         if self.threshold.0 != params.observation_radius || self.threshold == (0.0, 0.0) {
             self.threshold = (params.observation_radius, radius_threshold(params.observation_radius));
         }
