@@ -45,10 +45,8 @@ pub struct LaneScorer {
     totals: Vec<Lanes>,
     /// Per rover: the lanes where it observes some POI at some counted state.
     observes: Vec<u32>,
-    /// Of the (POI, state) at hand: the rovers some lane has within the radius.
-    candidates: Vec<u32>,
-    is_candidate: Vec<bool>,
-    /// Of the (POI, state) at hand: each rover's squared distances and radius mask.
+    /// Of the (POI, state) at hand: each rover's squared distances and radius mask (the lanes
+    /// where it is within the radius; 0 for a rover no lane has there).
     d2: Vec<Lanes>,
     masks: Vec<u32>,
 }
@@ -89,17 +87,30 @@ impl LaneScorer {
         if self.threshold.0 != params.observation_radius || self.threshold == (0.0, 0.0) {
             self.threshold = (params.observation_radius, radius_threshold(params.observation_radius));
         }
+        let group = Group { pois, xs, ys, n: n_rovers, params, kind, teams };
         #[cfg(target_arch = "x86_64")]
         if wide && crate::kernel::has_avx512() {
             // SAFETY: the CPU has AVX-512F/VL/DQ and AVX2 (checked just above).
-            return unsafe { score_avx512(self, pois, xs, ys, n_rovers, params, kind, teams, out) };
+            return unsafe { score_avx512(self, group, out) };
         } else if wide && std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { score_avx2(self, pois, xs, ys, n_rovers, params, kind, teams, out) };
+            return unsafe { score_avx2(self, group, out) };
         }
         let _ = wide;
-        score_by_need::<Exact>(self, pois, xs, ys, n_rovers, params, kind, teams, out)
+        score_by_need::<Exact>(self, group, out)
     }
+}
+
+/// What [`LaneScorer::score`] was asked to score, checked: handed down to the body as one.
+#[derive(Clone, Copy)]
+struct Group<'a> {
+    pois: PoiView<'a>,
+    xs: &'a [Lanes],
+    ys: &'a [Lanes],
+    n: usize,
+    params: &'a RewardParams,
+    kind: RewardKind,
+    teams: usize,
 }
 
 /// Entry points: the generic body compiled with each feature set.
@@ -107,19 +118,8 @@ macro_rules! entry {
     ($name:ident, $math:ty, $features:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        #[allow(clippy::too_many_arguments)]
-        unsafe fn $name(
-            s: &mut LaneScorer,
-            pois: PoiView<'_>,
-            xs: &[Lanes],
-            ys: &[Lanes],
-            n_rovers: usize,
-            params: &RewardParams,
-            kind: RewardKind,
-            teams: usize,
-            out: &mut [AgentOutcome],
-        ) {
-            score_by_need::<$math>(s, pois, xs, ys, n_rovers, params, kind, teams, out)
+        unsafe fn $name(s: &mut LaneScorer, group: Group<'_>, out: &mut [AgentOutcome]) {
+            score_by_need::<$math>(s, group, out)
         }
     };
 }
@@ -131,25 +131,14 @@ entry!(score_avx2, ExactAvx2, "avx2");
 /// and the variants then have constant trip counts (unrolled into lane code), and G keeps only
 /// the `req` closest.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn score_by_need<M: LaneMath>(
-    s: &mut LaneScorer,
-    pois: PoiView<'_>,
-    xs: &[Lanes],
-    ys: &[Lanes],
-    n: usize,
-    params: &RewardParams,
-    kind: RewardKind,
-    teams: usize,
-    out: &mut [AgentOutcome],
-) {
+fn score_by_need<M: LaneMath>(s: &mut LaneScorer, group: Group<'_>, out: &mut [AgentOutcome]) {
     macro_rules! by_need {
         ($(($need:literal, $slots:literal)),*) => {
-            match (params.requirements[0], kind) {
+            match (group.params.requirements[0], group.kind) {
                 $(
-                    ($need, RewardKind::G) => score_lanes::<M, $need, $need, 1>(s, pois, xs, ys, n, params, kind, teams, out),
-                    ($need, RewardKind::D) => score_lanes::<M, $need, $slots, 1>(s, pois, xs, ys, n, params, kind, teams, out),
-                    ($need, RewardKind::Dpp) => score_lanes::<M, $need, $slots, $need>(s, pois, xs, ys, n, params, kind, teams, out),
+                    ($need, RewardKind::G) => score_lanes::<M, $need, $need, 1>(s, group, out),
+                    ($need, RewardKind::D) => score_lanes::<M, $need, $slots, 1>(s, group, out),
+                    ($need, RewardKind::Dpp) => score_lanes::<M, $need, $slots, $need>(s, group, out),
                 )*
                 _ => unreachable!("LaneScorer::handles checked the requirement"),
             }
@@ -263,18 +252,12 @@ fn block_values(value: f32, scale: f32, sum: &Lanes, count: &[u32; LANES], enoug
 /// D++, whose removed values need the next closest), `V` variants per rover (1: removed, for
 /// D; `NEED`: removed and `1..NEED` copies, for D++).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
     s: &mut LaneScorer,
-    pois: PoiView<'_>,
-    xs: &[Lanes],
-    ys: &[Lanes],
-    n: usize,
-    params: &RewardParams,
-    kind: RewardKind,
-    teams: usize,
+    group: Group<'_>,
     out: &mut [AgentOutcome],
 ) {
+    let Group { pois, xs, ys, n, params, kind, teams } = group;
     const { assert!((S == NEED + 1 || S == NEED) && (V == 1 || V == NEED)) };
     debug_assert!(kind == RewardKind::G || S == NEED + 1);
     let states = counted_states(params, xs.len() / n);
@@ -287,7 +270,7 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
     };
     let counterfactuals = kind != RewardKind::G;
     let valid = if teams == LANES { u32::MAX } else { (1u32 << teams) - 1 };
-    let LaneScorer { untouched, touched, totals, observes, candidates, is_candidate, d2, masks, .. } = s;
+    let LaneScorer { untouched, touched, totals, observes, d2, masks, .. } = s;
     d2.resize(n, ZERO);
     masks.resize(n, 0);
     let (d2, masks) = (&mut d2[..n], &mut masks[..n]);
@@ -297,8 +280,6 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
     observes.resize(n, 0);
     untouched.resize(n, ZERO);
     touched.resize(n * V, ZERO);
-    is_candidate.clear();
-    is_candidate.resize(n, false);
     let (untouched, touched) = (&mut untouched[..n], &mut touched[..n * V]);
     let mut g = ZERO;
     for ((&px, &py), &value) in pois.x.iter().zip(pois.y).zip(pois.value) {
@@ -310,22 +291,20 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
         }
         for t in states.clone() {
             let (x, y) = (&xs[t * n..(t + 1) * n], &ys[t * n..(t + 1) * n]);
-            // Each lane's `NEED + 1` closest observers, ascending (clamped distances), and
-            // how many observers it has.
-            let mut top = [FAR; S];
-            let mut who = [NOBODY; S];
-            let mut count = [0u32; LANES];
-            candidates.clear();
             if distances::<M>(x, y, px, py, threshold, valid, d2, masks) == 0 {
                 // No lane has an observer: every value here is 0, which changes no maximum.
                 continue;
             }
+            // Each lane's `S` closest observers, ascending (clamped distances), and how many
+            // observers it has.
+            let mut top = [FAR; S];
+            let mut who = [NOBODY; S];
+            let mut count = [0u32; LANES];
             for (j, (d2, &inside)) in d2.iter().zip(masks.iter()).enumerate() {
                 if inside == 0 {
                     continue;
                 }
                 observes[j] |= inside;
-                candidates.push(j as u32);
                 // The rover's clamped distance where it observes, infinity elsewhere (it then
                 // changes no slot).
                 let mut d = ZERO;
@@ -377,11 +356,18 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
                     var[m] = block_values(value, scale, &sum, &count, (NEED - m) as u32);
                 }
             }
-            // Each candidate: in the lanes where it ranks below `NEED`, its variants' values;
-            // elsewhere the real value, which its change leaves alone.
-            for &i in candidates.iter() {
-                let i = i as usize;
-                is_candidate[i] = true;
+            // Each rover some lane has in the radius: in the lanes where it ranks below `NEED`,
+            // its variants' values; elsewhere the real value, which its change leaves alone. A
+            // rover no lane has here ranks nowhere: the real value in every lane.
+            for (i, &inside) in masks.iter().enumerate() {
+                let mut kept = untouched[i];
+                if inside == 0 {
+                    for l in 0..LANES {
+                        kept[l] = if base[l] > kept[l] { base[l] } else { kept[l] };
+                    }
+                    untouched[i] = kept;
+                    continue;
+                }
                 let mut values = [ZERO; V];
                 let mut ranked = [0u32; LANES];
                 for r in 0..NEED.min(most) {
@@ -397,7 +383,6 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
                         }
                     }
                 }
-                let mut kept = untouched[i];
                 for l in 0..LANES {
                     let v = pick(ranked[l], 0.0, base[l]);
                     kept[l] = if v > kept[l] { v } else { kept[l] };
@@ -410,17 +395,6 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
                     }
                     *acc = a;
                 }
-            }
-            for (kept, candidate) in untouched.iter_mut().zip(is_candidate.iter_mut()) {
-                if *candidate {
-                    *candidate = false;
-                    continue;
-                }
-                let mut k = *kept;
-                for l in 0..LANES {
-                    k[l] = if base[l] > k[l] { base[l] } else { k[l] };
-                }
-                *kept = k;
             }
         }
         for l in 0..LANES {
