@@ -16,6 +16,8 @@ use crate::math::{select, sigmoid_lanes};
 /// Teams per lane group.
 pub const LANES: usize = 16;
 pub type Lanes = [f32; LANES];
+/// Integers per lane: rover ids, or lane masks (all ones, or 0).
+pub type LaneIds = [u32; LANES];
 const ZERO: Lanes = [0.0; LANES];
 
 /// Lane-wise operations of the rollout. The provided methods are the exact ones (correctly
@@ -102,6 +104,44 @@ pub trait LaneMath {
         bits
     }
 
+    /// `a > b ? a : b`, lane by lane (x86's `max`; what the rewards' maxima over states are).
+    #[inline(always)]
+    fn max(mut a: Lanes, b: Lanes) -> Lanes {
+        for l in 0..LANES {
+            a[l] = if a[l] > b[l] { a[l] } else { b[l] };
+        }
+        a
+    }
+
+    /// The lane mask (all ones, or 0) of `a[l] < b[l]`.
+    #[inline(always)]
+    fn less(a: &Lanes, b: &Lanes) -> LaneIds {
+        let mut m = [0; LANES];
+        for l in 0..LANES {
+            m[l] = 0u32.wrapping_sub(u32::from(a[l] < b[l]));
+        }
+        m
+    }
+
+    /// The lane mask (all ones, or 0) of `ids[l] == id`.
+    #[inline(always)]
+    fn equal(ids: &LaneIds, id: u32) -> LaneIds {
+        let mut m = [0; LANES];
+        for l in 0..LANES {
+            m[l] = 0u32.wrapping_sub(u32::from(ids[l] == id));
+        }
+        m
+    }
+
+    /// `a` where the lane mask `m` is all ones, `b` where it is 0, bit for bit.
+    #[inline(always)]
+    fn pick(m: &LaneIds, mut a: Lanes, b: Lanes) -> Lanes {
+        for l in 0..LANES {
+            a[l] = f32::from_bits((a[l].to_bits() & m[l]) | (b[l].to_bits() & !m[l]));
+        }
+        a
+    }
+
     /// Adds `value` to the quadrant accumulator of `(u, v)` (`u` along the heading, `v` to
     /// its left), lane by lane, without branches: quadrant 1 where `u <= 0 < v`, 2 where
     /// `u < 0, v <= 0`, 3 where `u >= 0 > v`, 0 elsewhere.
@@ -158,6 +198,23 @@ impl LaneMath for ExactAvx2 {
     fn below(v: Lanes, threshold: f32) -> u32 {
         // SAFETY: only inlined into kernels compiled with AVX2 (see the module doc).
         unsafe { avx2::below(v, threshold) }
+    }
+
+    // As an intrinsic, so the lane rewards' insertion network is not vectorised across its
+    // slots (see the AVX-512 `less`).
+    #[inline(always)]
+    fn less(a: &Lanes, b: &Lanes) -> LaneIds {
+        use std::arch::x86_64::*;
+        // SAFETY: only inlined into kernels compiled with AVX2 (see the module doc).
+        unsafe {
+            let (a, b) = (avx2::load(*a), avx2::load(*b));
+            let mut out = [0; LANES];
+            for h in 0..2 {
+                let m = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(a[h], b[h]));
+                _mm256_storeu_si256(out.as_mut_ptr().add(8 * h).cast(), m);
+            }
+            out
+        }
     }
 
     // `mul_add` and `add` as intrinsics (a separate multiply and add, correctly rounded: the
@@ -218,6 +275,51 @@ impl LaneMath for ExactAvx512 {
     fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
         // SAFETY: only inlined into kernels compiled with AVX-512F (see the module doc).
         unsafe { avx512::add_quadrant(acc, u, v, value) }
+    }
+
+    // `less`, `max`, `equal` and `pick` as intrinsics: as lane loops, the lane rewards' loops
+    // around them (over the slots, over the rovers) were vectorised across their iterations,
+    // with gathers and scatters.
+    #[inline(always)]
+    fn max(a: Lanes, b: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: only inlined into kernels compiled with AVX-512F (see the module doc).
+        unsafe { avx512::store(_mm512_max_ps(avx512::load(a), avx512::load(b))) }
+    }
+
+    #[inline(always)]
+    fn less(a: &Lanes, b: &Lanes) -> LaneIds {
+        use std::arch::x86_64::*;
+        // SAFETY: 16 writable `u32`s; the caller runs with AVX-512F.
+        unsafe {
+            let m = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(avx512::load(*a), avx512::load(*b));
+            let mut out = [0; LANES];
+            _mm512_storeu_si512(out.as_mut_ptr().cast(), _mm512_maskz_set1_epi32(m, -1));
+            out
+        }
+    }
+
+    #[inline(always)]
+    fn equal(ids: &LaneIds, id: u32) -> LaneIds {
+        use std::arch::x86_64::*;
+        // SAFETY: 16 readable and writable `u32`s; the caller runs with AVX-512F.
+        unsafe {
+            let ids = _mm512_loadu_si512(ids.as_ptr().cast());
+            let m = _mm512_cmpeq_epi32_mask(ids, _mm512_set1_epi32(id as i32));
+            let mut out = [0; LANES];
+            _mm512_storeu_si512(out.as_mut_ptr().cast(), _mm512_maskz_set1_epi32(m, -1));
+            out
+        }
+    }
+
+    #[inline(always)]
+    fn pick(m: &LaneIds, a: Lanes, b: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let m = _mm512_movepi32_mask(_mm512_loadu_si512(m.as_ptr().cast()));
+            avx512::store(_mm512_mask_blend_ps(m, avx512::load(b), avx512::load(a)))
+        }
     }
 
     #[inline(always)]
@@ -714,6 +816,55 @@ mod tests {
                     assert_eq!(want, got, "row_len {row_len}, teams {teams}");
                 }
             }
+        }
+    }
+
+    /// The overridden lane compares and selects of `M` give the default ones' bits on ties,
+    /// signed zeros and infinities.
+    fn check_selects<M: LaneMath>() {
+        let special = [0.0, -0.0, 1.0, -1.0, 0.5, f32::INFINITY, f32::NEG_INFINITY, 3.0e-39, 2.5];
+        let (mut a, mut b) = (ZERO, ZERO);
+        for l in 0..LANES {
+            a[l] = special[l % special.len()];
+            b[l] = special[(l * 7 + 3) % special.len()];
+        }
+        // A tie, and signed zeros both ways round (`max` keeps the second of equal ones).
+        b[5] = a[5];
+        (a[6], b[6], a[7], b[7]) = (0.0, -0.0, -0.0, 0.0);
+        let bits = |v: Lanes| v.map(f32::to_bits);
+        assert_eq!(M::less(&a, &b), Exact::less(&a, &b));
+        assert_eq!(M::less(&b, &a), Exact::less(&b, &a));
+        assert_eq!(bits(M::max(a, b)), bits(Exact::max(a, b)));
+        assert_eq!(bits(M::max(b, a)), bits(Exact::max(b, a)));
+        let ids: LaneIds = std::array::from_fn(|l| (l % 3) as u32);
+        for id in 0..4 {
+            let m = M::equal(&ids, id);
+            assert_eq!(m, Exact::equal(&ids, id));
+            assert_eq!(bits(M::pick(&m, a, b)), bits(Exact::pick(&m, a, b)));
+        }
+        let m = Exact::less(&a, &b);
+        assert!(m.iter().any(|&x| x == u32::MAX) && m.iter().any(|&x| x == 0), "both kinds of lanes");
+    }
+
+    #[target_feature(enable = "avx2")]
+    fn check_selects_avx2() {
+        check_selects::<ExactAvx2>();
+    }
+
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2")]
+    fn check_selects_avx512() {
+        check_selects::<ExactAvx512>();
+    }
+
+    #[test]
+    fn wide_selects_equal_the_default_ones() {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 checked just above.
+            unsafe { check_selects_avx2() };
+        }
+        if crate::kernel::has_avx512() {
+            // SAFETY: the CPU has AVX-512F/VL/DQ and AVX2 (checked just above).
+            unsafe { check_selects_avx512() };
         }
     }
 

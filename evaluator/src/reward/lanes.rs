@@ -151,12 +151,6 @@ fn score_by_need<M: LaneMath>(s: &mut LaneScorer, group: Group<'_>, out: &mut [A
 // Lane masks are `0` or all ones and select with `&` and `|` ([`pick`]): the vectoriser kept
 // them in vector registers (`bool` lanes it did not).
 
-/// The lane mask of `b`.
-#[inline(always)]
-fn mask(b: bool) -> u32 {
-    0u32.wrapping_sub(u32::from(b))
-}
-
 /// `a` where `m` is all ones, `b` where it is 0.
 #[inline(always)]
 fn pick(m: u32, a: f32, b: f32) -> f32 {
@@ -171,12 +165,12 @@ fn pick(m: u32, a: f32, b: f32) -> f32 {
 /// carried form, a swap down the slots, was vectorised wrongly by rustc 1.95 / LLVM 22 at
 /// `opt-level = 2` for AVX2: the carried rover was lost.)
 #[inline(always)]
-fn insert<const S: usize>(top: &mut [Lanes; S], who: &mut [[u32; LANES]; S], d: &Lanes, j: u32) {
+fn insert<M: LaneMath, const S: usize>(top: &mut [Lanes; S], who: &mut [[u32; LANES]; S], d: &Lanes, j: u32) {
+    // The compares through `M`: as a lane loop, this loop was vectorised across the slots,
+    // with a gather and a scatter per lane.
     let mut closer = [[0u32; LANES]; S];
     for (closer, slot) in closer.iter_mut().zip(top.iter()) {
-        for l in 0..LANES {
-            closer[l] = mask(d[l] < slot[l]);
-        }
+        *closer = M::less(d, slot);
     }
     for k in (0..S).rev() {
         let (mut slot, mut slot_id) = (top[k], who[k]);
@@ -315,7 +309,7 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
                     d[l] = if seen { clamped } else { f32::INFINITY };
                     count[l] += u32::from(seen);
                 }
-                insert::<S>(&mut top, &mut who, &d, j as u32);
+                insert::<M, S>(&mut top, &mut who, &d, j as u32);
             }
             // The most observers any lane has: a value that needs more is 0 in every lane.
             let most = count[..teams].iter().copied().max().unwrap_or(0) as usize;
@@ -359,41 +353,27 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
             // Each rover some lane has in the radius: in the lanes where it ranks below `NEED`,
             // its variants' values; elsewhere the real value, which its change leaves alone. A
             // rover no lane has here ranks nowhere: the real value in every lane.
+            // Lane operations through `M` in this loop: as lane loops, the loop was vectorised
+            // across the rovers (gathers and scatters) for AVX-512.
             for (i, &inside) in masks.iter().enumerate() {
-                let mut kept = untouched[i];
                 if inside == 0 {
-                    for l in 0..LANES {
-                        kept[l] = if base[l] > kept[l] { base[l] } else { kept[l] };
-                    }
-                    untouched[i] = kept;
+                    untouched[i] = M::max(base, untouched[i]);
                     continue;
                 }
                 let mut values = [ZERO; V];
                 let mut ranked = [0u32; LANES];
                 for r in 0..NEED.min(most) {
-                    let ids = &who[r];
-                    let mut here = [0u32; LANES];
+                    let here = M::equal(&who[r], i as u32);
                     for l in 0..LANES {
-                        here[l] = mask(ids[l] == i as u32);
                         ranked[l] |= here[l];
                     }
                     for (values, var) in values.iter_mut().zip(&var[r]) {
-                        for l in 0..LANES {
-                            values[l] = pick(here[l], var[l], values[l]);
-                        }
+                        *values = M::pick(&here, *var, *values);
                     }
                 }
-                for l in 0..LANES {
-                    let v = pick(ranked[l], 0.0, base[l]);
-                    kept[l] = if v > kept[l] { v } else { kept[l] };
-                }
-                untouched[i] = kept;
+                untouched[i] = M::max(M::pick(&ranked, ZERO, base), untouched[i]);
                 for (acc, values) in touched[i * V..(i + 1) * V].iter_mut().zip(&values) {
-                    let mut a = *acc;
-                    for l in 0..LANES {
-                        a[l] = if values[l] > a[l] { values[l] } else { a[l] };
-                    }
-                    *acc = a;
+                    *acc = M::max(*values, *acc);
                 }
             }
         }
