@@ -843,7 +843,7 @@ mod tests {
             assert_eq!(bits(M::pick(&m, a, b)), bits(Exact::pick(&m, a, b)));
         }
         let m = Exact::less(&a, &b);
-        assert!(m.iter().any(|&x| x == u32::MAX) && m.iter().any(|&x| x == 0), "both kinds of lanes");
+        assert!(m.contains(&u32::MAX) && m.contains(&0), "both kinds of lanes");
     }
 
     #[target_feature(enable = "avx2")]
