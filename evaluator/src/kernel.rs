@@ -362,19 +362,24 @@ fn observe<M: LaneMath>(s: &mut LaneRollout, world: &World, params: &RewardParam
 #[inline(always)]
 fn pair_distances<M: LaneMath>(s: &mut LaneRollout, d_min: f32) {
     let n = s.n_rovers;
+    // Disjoint borrows (see `observe`): through `s`, every store reloaded the buffer's pointer
+    // and length.
+    let LaneRollout { x, y, pair_inv, .. } = s;
+    let (x, y, pair_inv) = (&x[..n], &y[..n], &mut pair_inv[..n * n]);
     // Every rover pair once: the distance is the same both ways (the differences are exact
     // negations), so the scalar rollout's per-direction value is reproduced bit for bit.
-    // Iterators rather than indices: bounds checks were a fifth of the kernel's instructions.
+    // Slices and iterators rather than indices: bounds checks were a fifth of the kernel's
+    // instructions (and `enumerate().skip(..)` stepped to its start one rover at a time).
     for j in 0..n {
-        let (xj, yj) = (s.x[j], s.y[j]);
-        for (k, (xk, yk)) in s.x.iter().zip(&s.y).enumerate().skip(j + 1) {
+        let (xj, yj) = (x[j], y[j]);
+        for (k, (xk, yk)) in (j + 1..n).zip(x[j + 1..].iter().zip(&y[j + 1..])) {
             let (mut rx, mut ry) = (ZERO, ZERO);
             for l in 0..LANES {
                 (rx[l], ry[l]) = (xk[l] - xj[l], yk[l] - yj[l]);
             }
             let inv = M::over_distance(1.0, M::norm2(rx, ry), d_min);
-            s.pair_inv[j * n + k] = inv;
-            s.pair_inv[k * n + j] = inv;
+            pair_inv[j * n + k] = inv;
+            pair_inv[k * n + j] = inv;
         }
     }
 }

@@ -461,7 +461,9 @@ mod avx512 {
     pub(super) unsafe fn logistic2(t: __m512) -> __m512 {
         // SAFETY: register-only intrinsics; the caller runs with AVX-512F.
         unsafe {
-            let t = _mm512_min_ps(_mm512_max_ps(t, _mm512_set1_ps(-EXP2_LIMIT)), _mm512_set1_ps(EXP2_LIMIT));
+            // `|t|` clamped, the sign kept: one `vrangeps` for a `max` and a `min` (immediate
+            // `0b00_10`: the smaller magnitude, with the sign of `t`).
+            let t = _mm512_range_ps::<0b0010>(t, _mm512_set1_ps(EXP2_LIMIT));
             let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
             let f = _mm512_sub_ps(t, n);
             let mut p = _mm512_set1_ps(EXP2_POLY[0]);
