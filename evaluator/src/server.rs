@@ -27,6 +27,32 @@ pub struct ServeOptions {
     /// Exit when this process is gone (the learner that spawned us).
     pub parent_pid: Option<u32>,
     pub kernel: Kernel,
+    /// The nice value to run at (0: as started). The learner starts its evaluators at
+    /// [`SPAWNED_NICE`]: see there.
+    pub nice: u8,
+}
+
+/// The nice value `stepstone` starts its evaluator processes at. Evaluators compute for as long
+/// as they have batches; the learner's threads wake for short bursts (a result to hand over, the
+/// next batch to write) and the evaluators wait on them. At the same priority a woken learner
+/// thread could wait for an evaluator's time slice to end while the evaluators' queues ran dry;
+/// below the learner's priority, the learner runs at once. With no other work on the machine
+/// the evaluators still get every cycle the learner leaves.
+pub const SPAWNED_NICE: u8 = 10;
+
+/// Lowers this process's priority to `nice` (0 leaves it).
+fn lower_priority(nice: u8) -> Result<(), String> {
+    if nice == 0 {
+        return Ok(());
+    }
+    #[cfg(unix)]
+    {
+        // SAFETY: `setpriority` on this process (`who = 0`) only changes its nice value.
+        if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, libc::c_int::from(nice)) } != 0 {
+            return Err(format!("cannot set nice {nice}: {}", std::io::Error::last_os_error()));
+        }
+    }
+    Ok(())
 }
 
 /// Whether process `pid` is alive (not gone, not a zombie).
@@ -48,6 +74,9 @@ fn log(message: &str) {
 
 /// Serves until told to stop, until the learner is gone, or until SIGINT/SIGTERM.
 pub fn serve(options: &ServeOptions) -> Result<(), String> {
+    if let Err(e) = lower_priority(options.nice) {
+        log(&format!("{e}; running at the priority it was started with"));
+    }
     if let Some(core) = options.core {
         let cores = core_affinity::get_core_ids().unwrap_or_default();
         match cores.iter().find(|c| c.id == core) {

@@ -149,6 +149,8 @@ pub struct EvaluatorArgs {
     pub max_result_outcomes: usize,
     #[arg(long)]
     pub kernel: Option<String>,
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=19))]
+    pub nice: u8,
 }
 
 #[derive(Debug, clap::Args)]

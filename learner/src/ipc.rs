@@ -22,7 +22,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use stepstone_evaluator::server::process_alive;
+use stepstone_evaluator::server::{SPAWNED_NICE, process_alive};
 use stepstone_evaluator::{Kernel, Trajectory, World};
 use stepstone_shared::wire::{
     BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, ResultHeader, ResultKind, SHUTDOWN, ServiceNames, Sizing, VERSION,
@@ -49,6 +49,8 @@ pub struct PoolOptions {
     pub sizing: Sizing,
     /// How long a batch may wait for any evaluator to attach.
     pub attach_timeout: Duration,
+    /// The nice value of the spawned evaluators (see [`SPAWNED_NICE`]).
+    pub nice: u8,
 }
 
 impl PoolOptions {
@@ -62,6 +64,7 @@ impl PoolOptions {
             executable: None,
             sizing: DEFAULT_SIZING,
             attach_timeout: Duration::from_secs(30),
+            nice: SPAWNED_NICE,
         }
     }
 }
@@ -256,6 +259,8 @@ fn spawn(shared_options: &PoolOptions, names: &ServiceNames, core: Option<usize>
         .arg(s.max_batch_floats.to_string())
         .arg("--max-result-outcomes")
         .arg(s.max_result_outcomes.to_string())
+        .arg("--nice")
+        .arg(shared_options.nice.to_string())
         .stdin(Stdio::null());
     if let Some(core) = core {
         cmd.arg("--core").arg(core.to_string());

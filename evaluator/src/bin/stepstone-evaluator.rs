@@ -32,6 +32,10 @@ struct Args {
     /// The rollout kernel [default: the fastest this CPU runs].
     #[arg(long)]
     kernel: Option<String>,
+    /// Run at this nice value, 0-19 (`stepstone` starts its evaluators at 10, below its own
+    /// threads, which feed them).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=19))]
+    nice: u8,
 }
 
 fn main() {
@@ -46,6 +50,7 @@ fn main() {
         core: args.core,
         parent_pid: args.parent,
         kernel,
+        nice: args.nice,
         sizing: Sizing {
             max_evaluators: args.max_evaluators,
             max_batch_floats: args.max_batch_floats,

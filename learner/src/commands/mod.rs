@@ -30,6 +30,7 @@ pub fn evaluator(args: &crate::cli::EvaluatorArgs) -> Result<(), Failure> {
         core: args.core,
         parent_pid: args.parent,
         kernel,
+        nice: args.nice,
         sizing: stepstone_shared::wire::Sizing {
             max_evaluators: args.max_evaluators,
             max_batch_floats: args.max_batch_floats,
