@@ -35,6 +35,9 @@ const NOBODY: [u32; LANES] = [u32::MAX; LANES];
 pub struct LaneScorer {
     /// `(radius, radius_threshold(radius))` of the last call.
     threshold: (f32, f32),
+    /// Per state: the box around every rover in every lane, `[min x, max x, min y, max y]`
+    /// (see [`far_from_all`]).
+    boxes: Vec<[f32; 4]>,
     /// Per rover, of the POI at hand: the maximum real value over the states where the rover
     /// is not one of the `req` closest (the states its change leaves alone).
     untouched: Vec<Lanes>,
@@ -220,6 +223,35 @@ pub(crate) fn distances<M: LaneMath>(
     any
 }
 
+/// The box `[min x, max x, min y, max y]` around the rows `xs`, `ys`, all lanes.
+#[inline(always)]
+fn bounding_box(xs: &[Lanes], ys: &[Lanes]) -> [f32; 4] {
+    let (mut lo_x, mut hi_x, mut lo_y, mut hi_y) = (FAR, [f32::NEG_INFINITY; LANES], FAR, [f32::NEG_INFINITY; LANES]);
+    for (x, y) in xs.iter().zip(ys) {
+        for l in 0..LANES {
+            lo_x[l] = lo_x[l].min(x[l]);
+            hi_x[l] = hi_x[l].max(x[l]);
+            lo_y[l] = lo_y[l].min(y[l]);
+            hi_y[l] = hi_y[l].max(y[l]);
+        }
+    }
+    let fold = |v: Lanes, f: fn(f32, f32) -> f32| v.into_iter().reduce(f).unwrap_or(0.0);
+    [fold(lo_x, f32::min), fold(hi_x, f32::max), fold(lo_y, f32::min), fold(hi_y, f32::max)]
+}
+
+/// Whether no point of `b` (see [`bounding_box`]) is within the radius of `(px, py)`, by
+/// [`distances`]' test: its nearest point's `dx^2 + dy^2` is not below `threshold`. Exact,
+/// not an estimate: for a rover inside the box `|x - px| >= |nearest x - px|`, correct rounding
+/// keeps that order through the difference, the squares and the sum, so the rover's own
+/// squared distance is not below the box's either.
+#[inline(always)]
+fn far_from_all(b: &[f32; 4], px: f32, py: f32, threshold: f32) -> bool {
+    // `max` then `min`, not `clamp`: no panic on a box that is not one.
+    let (dx, dy) = (px.max(b[0]).min(b[1]) - px, py.max(b[2]).min(b[3]) - py);
+    let d2 = dx * dx + dy * dy;
+    !(d2 < threshold)
+}
+
 /// `sum += row`, lane by lane.
 #[inline(always)]
 fn add_row(sum: &mut Lanes, row: &Lanes) {
@@ -264,7 +296,9 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
     };
     let counterfactuals = kind != RewardKind::G;
     let valid = if teams == LANES { u32::MAX } else { (1u32 << teams) - 1 };
-    let LaneScorer { untouched, touched, totals, observes, d2, masks, .. } = s;
+    let LaneScorer { boxes, untouched, touched, totals, observes, d2, masks, .. } = s;
+    boxes.clear();
+    boxes.extend(states.clone().map(|t| bounding_box(&xs[t * n..(t + 1) * n], &ys[t * n..(t + 1) * n])));
     d2.resize(n, ZERO);
     masks.resize(n, 0);
     let (d2, masks) = (&mut d2[..n], &mut masks[..n]);
@@ -283,10 +317,14 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
             untouched.fill(ZERO);
             touched.fill(ZERO);
         }
-        for t in states.clone() {
+        for (t, bounds) in states.clone().zip(boxes.iter()) {
+            // No lane has an observer (every value here is 0, which changes no maximum) when
+            // the POI is far from the box around all rovers, or else by the distances.
+            if far_from_all(bounds, px, py, threshold) {
+                continue;
+            }
             let (x, y) = (&xs[t * n..(t + 1) * n], &ys[t * n..(t + 1) * n]);
             if distances::<M>(x, y, px, py, threshold, valid, d2, masks) == 0 {
-                // No lane has an observer: every value here is 0, which changes no maximum.
                 continue;
             }
             // Each lane's `S` closest observers, ascending (clamped distances), and how many
@@ -400,5 +438,52 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
             let observes = observes[i] >> l & 1 == 1;
             *agent = outcome(kind, g[l], observes, n as u32, cap, |v| totals[i * V + v][l]);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A point of a box the test calls far gets no rover of the box within the radius, by the
+    /// distance pass's own arithmetic: corners, edges and points inside, around POIs on every
+    /// side of boxes, including ones at the radius's edge.
+    #[test]
+    fn far_from_all_never_skips_an_observer() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let (mut far, mut near) = (0, 0);
+        for _ in 0..20_000 {
+            let radius = 0.5 + 4.0 * next();
+            let threshold = radius_threshold(radius);
+            let (x0, y0) = (20.0 * next(), 20.0 * next());
+            let b = [x0, x0 + 5.0 * next(), y0, y0 + 5.0 * next()];
+            // POIs near the box's edges: about the radius away, on every side.
+            let (px, py) = (b[0] - radius + (b[1] - b[0] + 2.0 * radius) * next(), b[2] - radius * 1.2 * next());
+            let (px, py) = if next() < 0.5 { (px, py) } else { (py - y0 + x0, px - x0 + y0) };
+            if !far_from_all(&b, px, py, threshold) {
+                near += 1;
+                continue;
+            }
+            far += 1;
+            let mut points = vec![(b[0], b[2]), (b[0], b[3]), (b[1], b[2]), (b[1], b[3])];
+            for _ in 0..8 {
+                let (u, v) = (next(), next());
+                points.push((b[0] + (b[1] - b[0]) * u, b[2]));
+                points.push((b[0], b[2] + (b[3] - b[2]) * v));
+                points.push((b[0] + (b[1] - b[0]) * u, b[2] + (b[3] - b[2]) * v));
+            }
+            for (x, y) in points {
+                let (x, y) = (x.max(b[0]).min(b[1]), y.max(b[2]).min(b[3]));
+                let (dx, dy) = (x - px, y - py);
+                assert!(!(dx * dx + dy * dy < threshold), "box {b:?}, POI ({px}, {py}), rover ({x}, {y}) inside");
+            }
+        }
+        assert!(far > 1000 && near > 1000, "both kinds of POIs: {far} far, {near} near");
     }
 }
