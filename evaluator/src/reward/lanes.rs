@@ -248,8 +248,8 @@ fn bounding_box(xs: &[Lanes], ys: &[Lanes]) -> [f32; 4] {
 fn far_from_all(b: &[f32; 4], px: f32, py: f32, threshold: f32) -> bool {
     // `max` then `min`, not `clamp`: no panic on a box that is not one.
     let (dx, dy) = (px.max(b[0]).min(b[1]) - px, py.max(b[2]).min(b[3]) - py);
-    let d2 = dx * dx + dy * dy;
-    !(d2 < threshold)
+    // (A NaN, which finite positions never give, would not skip.)
+    dx * dx + dy * dy >= threshold
 }
 
 /// `sum += row`, lane by lane.
@@ -481,7 +481,7 @@ mod tests {
             for (x, y) in points {
                 let (x, y) = (x.max(b[0]).min(b[1]), y.max(b[2]).min(b[3]));
                 let (dx, dy) = (x - px, y - py);
-                assert!(!(dx * dx + dy * dy < threshold), "box {b:?}, POI ({px}, {py}), rover ({x}, {y}) inside");
+                assert!(dx * dx + dy * dy >= threshold, "box {b:?}, POI ({px}, {py}), rover ({x}, {y}) inside");
             }
         }
         assert!(far > 1000 && near > 1000, "both kinds of POIs: {far} far, {near} near");
