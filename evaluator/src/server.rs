@@ -55,6 +55,10 @@ fn lower_priority(nice: u8) -> Result<(), String> {
     Ok(())
 }
 
+/// Session notifiers an evaluator keeps at most (a run opens one session per trial); past
+/// that they are all dropped and opened again as batches come.
+const MAX_SESSION_NOTIFIERS: usize = 64;
+
 /// Whether process `pid` is alive (not gone, not a zombie).
 pub fn process_alive(pid: u32) -> bool {
     match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
@@ -107,8 +111,30 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         let mut sample = sample.write_from_fn(|_| AgentOutcome::default());
         fill(sample.payload_mut());
         sample.send().map_err(|e| format!("send result: {e:?}"))?;
-        let _ = notify.notify();
         Ok(())
+    };
+    // A batch's outcomes wake only its session's thread, through the session's own event
+    // service (opened on its first batch; `Links::session_done`); everything else, and a
+    // session whose service does not open, wakes the learner's dispatcher.
+    let mut sessions: HashMap<u64, iceoryx2::port::notifier::Notifier<Ipc>> = HashMap::new();
+    let mut announce = |world: Option<u64>| {
+        if let Some(world) = world {
+            if !sessions.contains_key(&world) {
+                if sessions.len() >= MAX_SESSION_NOTIFIERS {
+                    sessions.clear();
+                }
+                let opened = Links::session_done(&node, &names, &options.sizing, world, false)
+                    .and_then(|service| service.notifier_builder().create().map_err(|e| format!("{e:?}")));
+                if let Ok(notifier) = opened {
+                    sessions.insert(world, notifier);
+                }
+            }
+            if let Some(notifier) = sessions.get(&world) {
+                let _ = notifier.notify();
+                return;
+            }
+        }
+        let _ = notify.notify();
     };
     let hello = ResultHeader {
         magic: MAGIC,
@@ -118,6 +144,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         ..Default::default()
     };
     send(hello, 0, &mut |_| {})?;
+    announce(None);
     let mut evaluators: HashMap<u64, Evaluator> = HashMap::new();
     let mut learner = options.parent_pid;
     let mut last_check = Instant::now();
@@ -185,6 +212,9 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                         ..hello
                     };
                     send(header, 0, &mut |_| {})?;
+                    // The dispatcher too: a rejected sample may name no session.
+                    announce(Some(h.world_id));
+                    announce(None);
                 }
                 Ok(checked) => {
                     let evaluator = evaluators.get_mut(&h.world_id).expect("checked");
@@ -197,6 +227,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                     worked = true;
                     let agents = h.team_count as usize * h.agents_per_team as usize;
                     send(header, agents, &mut |out| evaluator.evaluate_checked(&checked, out))?;
+                    announce(Some(h.world_id));
                 }
             }
         }
@@ -215,10 +246,12 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         if learner.is_none() && last_hello.elapsed() > Duration::from_millis(500) {
             last_hello = Instant::now();
             send(hello, 0, &mut |_| {})?;
+            announce(None);
         }
     }
     let bye = ResultHeader { kind: ResultKind::Bye as u32, ..hello };
     let _ = send(bye, 0, &mut |_| {});
+    announce(None);
     Ok(())
 }
 

@@ -2,9 +2,12 @@
 //! [`Backend`].
 //!
 //! Trial threads loan batch samples from one thread-safe publisher and copy their team block
-//! into shared memory, name a target evaluator (the least loaded), and wait on a condition
-//! variable. A dispatcher thread blocks on the `result-ready` event, hands each result to its
-//! trial, and every 100 ms checks that the evaluators are alive. The batches of an evaluator
+//! into shared memory, name a target evaluator (the least loaded), and wait on their session's
+//! own event service, which evaluators notify after each of that session's outcomes: the
+//! woken thread takes the results waiting itself (`drain`), with no hand-over through another
+//! thread. A dispatcher thread blocks on the `result-ready` event (hellos, byes, rejections),
+//! takes whatever results nobody took, and every 100 ms checks that the evaluators are alive;
+//! a trial thread sees a lost batch within its 20 ms wait. The batches of an evaluator
 //! that died are marked lost and their trials send them again to another evaluator (or to
 //! the one respawned in its place), so a run finishes with the same results as an
 //! undisturbed one: evaluation is a pure function of (world, weights, failures, kind).
@@ -75,7 +78,7 @@ pub struct TransportStats {
     pub batches: u64,
     /// Nanoseconds trial threads spent loaning, writing and sending batch samples.
     pub send_ns: u64,
-    /// Nanoseconds trial threads spent copying results out.
+    /// Nanoseconds trial threads spent taking results in and copying them out.
     pub receive_ns: u64,
 }
 
@@ -89,10 +92,9 @@ enum Teams<'a, 'f> {
 
 #[derive(Debug)]
 enum Pending {
-    /// Sent to `target`; `waiter` is the trial thread to wake when it is answered.
+    /// Sent to `target`, not answered yet.
     Waiting {
         target: u32,
-        waiter: std::thread::Thread,
     },
     Done(Vec<AgentOutcome>),
     Lost,
@@ -118,6 +120,9 @@ struct Shared {
     batches: Publisher<Ipc, [f32], BatchHeader>,
     worlds: Publisher<Ipc, [u8], WorldHeader>,
     wake: Notifier<Ipc>,
+    /// The results, drained by whichever thread wakes first: a session's thread for its own
+    /// outcomes, the dispatcher for the rest (see [`drain`]).
+    results: Mutex<Subscriber<Ipc, [AgentOutcome], ResultHeader>>,
     state: Mutex<State>,
     changed: Condvar,
     options: PoolOptions,
@@ -322,6 +327,7 @@ impl ProcessPool {
             batches,
             worlds,
             wake,
+            results: Mutex::new(results),
             state: Mutex::new(State { children, ..State::default() }),
             changed: Condvar::new(),
             options,
@@ -335,7 +341,7 @@ impl ProcessPool {
         let for_thread = Arc::clone(&shared);
         let dispatcher = std::thread::Builder::new()
             .name("stepstone-dispatch".into())
-            .spawn(move || dispatch(&for_thread, &results, &listener))
+            .spawn(move || dispatch(&for_thread, &listener))
             .context("cannot start the dispatcher thread")?;
         Ok(ProcessPool { shared: std::mem::ManuallyDrop::new(shared), dispatcher: Some(dispatcher) })
     }
@@ -420,12 +426,9 @@ impl Drop for ProcessPool {
     }
 }
 
-/// The dispatcher: results to their trials, evaluator liveness, respawns.
-fn dispatch(
-    shared: &Shared,
-    results: &Subscriber<Ipc, [AgentOutcome], ResultHeader>,
-    listener: &iceoryx2::port::listener::Listener<Ipc>,
-) {
+/// The dispatcher: evaluator liveness, respawns, and the results no session thread takes
+/// (hellos, byes, rejections; outcomes too when a session thread is slow to wake).
+fn dispatch(shared: &Shared, listener: &iceoryx2::port::listener::Listener<Ipc>) {
     let mut last_check = Instant::now();
     loop {
         if shared.lock().shutting_down {
@@ -433,62 +436,67 @@ fn dispatch(
         }
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(20));
         let _ = listener.try_wait(|_| {});
-        loop {
-            let sample = match results.receive() {
-                Ok(Some(sample)) => sample,
-                Ok(None) => break,
-                Err(e) => {
-                    shared.lock().dispatcher_error = Some(format!("receiving results: {e:?}"));
-                    shared.changed.notify_all();
-                    return;
-                }
-            };
-            let h = *sample.user_header();
-            if h.magic != MAGIC || h.version != VERSION {
-                continue;
-            }
-            let mut state = shared.lock();
-            match ResultKind::from_code(h.kind) {
-                Some(ResultKind::Hello) => {
-                    state.evaluators.entry(h.evaluator).or_insert(0);
-                }
-                Some(ResultKind::Bye) => lose_evaluator(&mut state, h.evaluator),
-                Some(kind @ (ResultKind::Outcomes | ResultKind::Error)) => {
-                    if let Some(Pending::Waiting { target, waiter }) = state.pending.get(&h.batch_id) {
-                        let (target, waiter) = (*target, waiter.clone());
-                        let done = if kind == ResultKind::Outcomes {
-                            let mut outcomes = state.spare_results.pop().unwrap_or_default();
-                            outcomes.clear();
-                            outcomes.extend_from_slice(sample.payload());
-                            Pending::Done(outcomes)
-                        } else {
-                            Pending::Failed(WireError::from_code(h.error))
-                        };
-                        state.pending.insert(h.batch_id, done);
-                        let was_full = state.in_flight + 1 >= shared.options.sizing.queue;
-                        state.in_flight = state.in_flight.saturating_sub(1);
-                        if let Some(load) = state.evaluators.get_mut(&target) {
-                            *load = load.saturating_sub(1);
-                        }
-                        drop(state);
-                        // Wake only the trial that waits for this batch (and senders waiting
-                        // for room, when the queue was full).
-                        waiter.unpark();
-                        if was_full {
-                            shared.changed.notify_all();
-                        }
-                        continue;
-                    }
-                }
-                None => {}
-            }
-            drop(state);
+        if let Err(e) = drain(shared) {
+            shared.lock().dispatcher_error = Some(e);
             shared.changed.notify_all();
+            return;
         }
         if last_check.elapsed() >= Duration::from_millis(100) {
             last_check = Instant::now();
             check_liveness(shared);
         }
+    }
+}
+
+/// Takes every result waiting and records it: outcomes and rejections into `pending` (their
+/// session thread, woken by its own event, finds them there), hellos and byes into the
+/// evaluator table. Any thread may call it.
+fn drain(shared: &Shared) -> Result<(), String> {
+    let results = shared.results.lock().unwrap_or_else(|e| e.into_inner());
+    loop {
+        let sample = match results.receive() {
+            Ok(Some(sample)) => sample,
+            Ok(None) => return Ok(()),
+            Err(e) => return Err(format!("receiving results: {e:?}")),
+        };
+        let h = *sample.user_header();
+        if h.magic != MAGIC || h.version != VERSION {
+            continue;
+        }
+        let mut state = shared.lock();
+        match ResultKind::from_code(h.kind) {
+            Some(ResultKind::Hello) => {
+                state.evaluators.entry(h.evaluator).or_insert(0);
+            }
+            Some(ResultKind::Bye) => lose_evaluator(&mut state, h.evaluator),
+            Some(kind @ (ResultKind::Outcomes | ResultKind::Error)) => {
+                if let Some(&Pending::Waiting { target }) = state.pending.get(&h.batch_id) {
+                    let done = if kind == ResultKind::Outcomes {
+                        let mut outcomes = state.spare_results.pop().unwrap_or_default();
+                        outcomes.clear();
+                        outcomes.extend_from_slice(sample.payload());
+                        Pending::Done(outcomes)
+                    } else {
+                        Pending::Failed(WireError::from_code(h.error))
+                    };
+                    state.pending.insert(h.batch_id, done);
+                    let was_full = state.in_flight + 1 >= shared.options.sizing.queue;
+                    state.in_flight = state.in_flight.saturating_sub(1);
+                    if let Some(load) = state.evaluators.get_mut(&target) {
+                        *load = load.saturating_sub(1);
+                    }
+                    drop(state);
+                    // Senders waiting for room, when the queue was full.
+                    if was_full {
+                        shared.changed.notify_all();
+                    }
+                    continue;
+                }
+            }
+            None => {}
+        }
+        drop(state);
+        shared.changed.notify_all();
     }
 }
 
@@ -499,10 +507,9 @@ fn lose_evaluator(state: &mut State, pid: u32) {
     }
     let mut lost = 0;
     for pending in state.pending.values_mut() {
-        if let Pending::Waiting { target, waiter } = pending
+        if let Pending::Waiting { target } = pending
             && *target == pid
         {
-            waiter.unpark();
             *pending = Pending::Lost;
             lost += 1;
         }
@@ -547,8 +554,14 @@ fn check_liveness(shared: &Shared) {
 impl Backend for ProcessPool {
     fn open(&self, domain: &Domain, world_seed: u64) -> anyhow::Result<Box<dyn Session>> {
         let world_id = self.shared.next_world.fetch_add(1, Ordering::Relaxed);
+        let shared = &self.shared;
+        let done_service = Links::session_done(&shared.node, &shared.names, &shared.options.sizing, world_id, true)
+            .map_err(|e| anyhow!("session event: {e}"))?;
+        let done = done_service.listener_builder().create().map_err(|e| anyhow!("session listener: {e:?}"))?;
         let session = PoolSession {
             shared: Arc::clone(&*self.shared),
+            done,
+            _done_service: done_service,
             domain: domain.clone(),
             world: World::generate(domain, world_seed),
             world_id,
@@ -568,6 +581,9 @@ impl Backend for ProcessPool {
 
 struct PoolSession {
     shared: Arc<Shared>,
+    /// Woken when an evaluator has sent the outcome of one of this session's batches.
+    done: iceoryx2::port::listener::Listener<Ipc>,
+    _done_service: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
     domain: Domain,
     world: World,
     world_id: u64,
@@ -637,7 +653,7 @@ impl PoolSession {
         let id = shared.next_batch.fetch_add(1, Ordering::Relaxed);
         {
             let mut state = shared.lock();
-            state.pending.insert(id, Pending::Waiting { target, waiter: std::thread::current() });
+            state.pending.insert(id, Pending::Waiting { target });
             state.in_flight += 1;
             *state.evaluators.entry(target).or_insert(0) += 1;
         }
@@ -724,6 +740,11 @@ impl PoolSession {
             let mut resend = Vec::new();
             {
                 let shared = &self.shared;
+                // This thread takes the results itself (its event woke it, or the timeout):
+                // no hand-over through the dispatcher.
+                let start = Instant::now();
+                drain(shared).map_err(|e| anyhow!("evaluator transport failed: {e}"))?;
+                shared.receive_ns.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
                 let mut state = shared.lock();
                 for (k, id) in ids.iter().enumerate() {
                     if done[k] {
@@ -771,10 +792,12 @@ impl PoolSession {
                     bail!("evaluator transport failed: {e}");
                 }
                 if resend.is_empty() && remaining > 0 {
-                    // The dispatcher unparks this thread when one of its batches is answered
-                    // or lost; the timeout only guards against a missed wake-up.
+                    // An evaluator notifies this session's event after each of its outcomes
+                    // (a result another thread drained meanwhile is in `pending` by then); a
+                    // lost batch, or a rejection the dispatcher took, is seen at the timeout.
                     drop(state);
-                    std::thread::park_timeout(Duration::from_millis(100));
+                    let _ = self.done.timed_wait(|_| {}, Duration::from_millis(20));
+                    let _ = self.done.try_wait(|_| {});
                 }
             }
             if !resend.is_empty() {

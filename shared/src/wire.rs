@@ -271,6 +271,27 @@ impl Links {
         };
         Ok(Links { batches, results, worlds, batch_ready: event("batch-ready")?, result_ready: event("result-ready")? })
     }
+
+    /// The event service that announces the outcomes of one session's batches (the session of
+    /// world `world_id`), so only that session's thread wakes for them. The learner's session
+    /// creates it (`create`); an evaluator only opens it, so a sample naming a world no session
+    /// has creates nothing.
+    pub fn session_done(
+        node: &Node<Ipc>,
+        names: &ServiceNames,
+        sizing: &Sizing,
+        world_id: u64,
+        create: bool,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, String> {
+        let what = format!("done-{world_id}");
+        let name: ServiceName =
+            names.name(&what).as_str().try_into().map_err(|e| format!("service name {}: {e:?}", names.name(&what)))?;
+        let ports = sizing.max_evaluators + 2;
+        let builder =
+            node.service_builder(&name).event().max_notifiers(ports + 2).max_listeners(2).max_nodes(ports + 4);
+        let failed = |e: &dyn std::fmt::Debug| format!("{}: {e:?}", names.name(&what));
+        if create { builder.open_or_create().map_err(|e| failed(&e)) } else { builder.open().map_err(|e| failed(&e)) }
+    }
 }
 
 #[cfg(test)]
