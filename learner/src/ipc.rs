@@ -683,14 +683,18 @@ impl PoolSession {
                 let src = &weights[team_start * team_len..(team_start + teams) * team_len];
                 let (dst, flags) = sample.payload_mut().split_at_mut(teams * team_len);
                 assert!(dst.len() == src.len() && flags.len() == failed.len(), "batch shape checked by the caller");
-                for (d, &w) in dst.iter_mut().zip(src) {
-                    d.write(w);
-                }
+                // The C library's `memcpy` (run-time dispatched: `rep movsb` or the widest
+                // vectors) rather than the baseline SSE2 loop the compiler made of a zip.
+                // SAFETY: `dst` and `src` have the same length (asserted) and do not overlap
+                // (the caller's memory and the loaned sample); `MaybeUninit<f32>` has the
+                // layout of `f32`.
+                unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<f32>(), src.len()) };
                 for (d, &f) in flags.iter_mut().zip(failed) {
                     d.write(flag(f));
                 }
-                // SAFETY: the two loops wrote every element of the payload (`dst` and `flags`
-                // are all of it, and their lengths are those of `src` and `failed`, asserted).
+                // SAFETY: the copy and the loop wrote every element of the payload (`dst` and
+                // `flags` are all of it, and their lengths are those of `src` and `failed`,
+                // asserted).
                 unsafe { sample.assume_init() }
             }
             Teams::Fill(fill) => {
