@@ -205,6 +205,11 @@ impl Sizing {
 
 pub type Ipc = ipc_threadsafe::Service;
 
+/// The largest event id of the run's event services: only the default id 0 is sent. (The
+/// default, 255, made every wait swap four words of ids, each a cache line the other process
+/// had just written.)
+const EVENT_ID_MAX: usize = 1;
+
 /// The port factories of one run's services, opened or created with identical settings by
 /// both sides.
 pub struct Links {
@@ -263,6 +268,7 @@ impl Links {
         let event = |what: &str| -> Result<_, String> {
             node.service_builder(&name(what)?)
                 .event()
+                .event_id_max_value(EVENT_ID_MAX)
                 .max_notifiers(ports + 2)
                 .max_listeners(ports + 2)
                 .max_nodes(ports + 4)
@@ -287,8 +293,13 @@ impl Links {
         let name: ServiceName =
             names.name(&what).as_str().try_into().map_err(|e| format!("service name {}: {e:?}", names.name(&what)))?;
         let ports = sizing.max_evaluators + 2;
-        let builder =
-            node.service_builder(&name).event().max_notifiers(ports + 2).max_listeners(2).max_nodes(ports + 4);
+        let builder = node
+            .service_builder(&name)
+            .event()
+            .event_id_max_value(EVENT_ID_MAX)
+            .max_notifiers(ports + 2)
+            .max_listeners(2)
+            .max_nodes(ports + 4);
         let failed = |e: &dyn std::fmt::Debug| format!("{}: {e:?}", names.name(&what));
         if create { builder.open_or_create().map_err(|e| failed(&e)) } else { builder.open().map_err(|e| failed(&e)) }
     }
