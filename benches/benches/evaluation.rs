@@ -38,7 +38,11 @@ fn rollout(c: &mut Criterion) {
     {
         let mut lanes = LaneRollout::new();
         g.bench_function(format!("lanes/{}", kernel.name()), |b| {
-            b.iter(|| lanes.run(kernel, &d, &world, black_box(&w), LANES, &failed))
+            // The rollout and the observation lists, as before `observe` was a call of its own.
+            b.iter(|| {
+                lanes.run(kernel, &d, &world, black_box(&w), LANES, &failed);
+                lanes.observe(kernel != Kernel::Baseline, &world, &d.reward, LANES);
+            })
         });
     }
     g.finish();
@@ -112,7 +116,7 @@ fn lane_rewards(c: &mut Criterion) {
     let w = weights(LANES * d.n_rovers() * d.n_weights());
     let failed = vec![false; d.n_rovers()];
     let mut lanes = LaneRollout::new();
-    lanes.run_trajectories(Kernel::best(), &d, &world, &w, LANES, &failed);
+    lanes.run(Kernel::best(), &d, &world, &w, LANES, &failed);
     let (xs, ys) = lanes.positions();
     let pois = PoiView { x: &world.poi_x, y: &world.poi_y, value: &world.poi_value };
     let mut scorer = LaneScorer::new();

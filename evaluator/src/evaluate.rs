@@ -229,13 +229,14 @@ impl Evaluator {
         for (g, (weights, agents)) in batch.weights.chunks(LANES * team_len).zip(out.chunks_mut(LANES * n)).enumerate()
         {
             teams = weights.len() / team_len;
+            // The widest vectors this CPU has, except for the baseline kernel (the same bits).
+            let wide = self.kernel != Kernel::Baseline;
+            self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
             if in_lanes {
-                self.lanes.run_trajectories(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
                 let (xs, ys) = self.lanes.positions();
-                let wide = self.kernel != Kernel::Baseline;
                 self.lane_rewards.score(wide, pois, xs, ys, n, params, batch.kind, teams, agents);
             } else {
-                self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
+                self.lanes.observe(wide, &self.world, params, teams);
                 for (lane, team_out) in agents.chunks_exact_mut(n).enumerate() {
                     let observed = self.lanes.observed(lane);
                     let types = &self.world.rover_types;

@@ -133,9 +133,9 @@ impl LaneRollout {
         LaneRollout::default()
     }
 
-    /// Rolls out `teams <= LANES` teams (`weights` is `teams x n_rovers x n_weights`) and
-    /// lists each lane's observations ([`LaneRollout::observed`]). `kernel` must be a lane
-    /// kernel this CPU runs.
+    /// Rolls out `teams <= LANES` teams (`weights` is `teams x n_rovers x n_weights`): the
+    /// trajectories ([`LaneRollout::positions`]); [`LaneRollout::observe`] lists what they
+    /// observe. `kernel` must be a lane kernel this CPU runs.
     pub fn run(
         &mut self,
         kernel: Kernel,
@@ -145,54 +145,41 @@ impl LaneRollout {
         teams: usize,
         failed: &[bool],
     ) {
-        self.roll(kernel, domain, world, weights, teams, failed, true);
-    }
-
-    /// [`LaneRollout::run`] without the observation lists, for a caller that reads the
-    /// trajectories itself ([`LaneRollout::positions`]).
-    pub fn run_trajectories(
-        &mut self,
-        kernel: Kernel,
-        domain: &Domain,
-        world: &World,
-        weights: &[f32],
-        teams: usize,
-        failed: &[bool],
-    ) {
-        self.roll(kernel, domain, world, weights, teams, failed, false);
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn roll(
-        &mut self,
-        kernel: Kernel,
-        domain: &Domain,
-        world: &World,
-        weights: &[f32],
-        teams: usize,
-        failed: &[bool],
-        observe: bool,
-    ) {
         assert!(teams <= LANES && kernel != Kernel::Scalar && kernel.available());
+        // No stale lists from an earlier run.
+        self.observed.iter_mut().for_each(Vec::clear);
         let s = self;
         match kernel {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `kernel.available()` checked that the CPU has AVX-512F/VL/DQ, AVX2, FMA.
-            Kernel::Avx512 => unsafe { run_fast_avx512(s, domain, world, weights, teams, failed, observe) },
+            Kernel::Avx512 => unsafe { run_fast_avx512(s, domain, world, weights, teams, failed) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `kernel.available()` checked that the CPU has AVX2 and FMA.
-            Kernel::Avx2 => unsafe { run_fast_avx2(s, domain, world, weights, teams, failed, observe) },
+            Kernel::Avx2 => unsafe { run_fast_avx2(s, domain, world, weights, teams, failed) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: checked just before each call.
-            Kernel::Portable if has_avx512() => unsafe {
-                run_exact_avx512(s, domain, world, weights, teams, failed, observe)
-            },
+            Kernel::Portable if has_avx512() => unsafe { run_exact_avx512(s, domain, world, weights, teams, failed) },
             #[cfg(target_arch = "x86_64")]
-            Kernel::Portable if has_avx2() => unsafe {
-                run_exact_avx2(s, domain, world, weights, teams, failed, observe)
-            },
-            _ => run_lanes::<Exact>(s, domain, world, weights, teams, failed, observe),
+            Kernel::Portable if has_avx2() => unsafe { run_exact_avx2(s, domain, world, weights, teams, failed) },
+            _ => run_lanes::<Exact>(s, domain, world, weights, teams, failed),
         }
+    }
+
+    /// Lists each of the first `teams` lanes' observations of the last run
+    /// ([`LaneRollout::observed`]): exact operations only, so the same lists whatever the
+    /// kernel; `wide` lets it use the widest vectors this CPU has.
+    pub fn observe(&mut self, wide: bool, world: &World, params: &RewardParams, teams: usize) {
+        assert!(teams <= LANES);
+        #[cfg(target_arch = "x86_64")]
+        if wide && has_avx512() {
+            // SAFETY: the CPU has AVX-512F/VL/DQ and AVX2 (checked just above).
+            return unsafe { observe_avx512(self, world, params, teams) };
+        } else if wide && has_avx2() {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { observe_avx2(self, world, params, teams) };
+        }
+        let _ = wide;
+        observe::<Exact>(self, world, params, teams)
     }
 
     /// The positions of the last run: `(x, y)`, `(T + 1) x n_rovers` lane rows (state-major),
@@ -233,9 +220,8 @@ macro_rules! entry {
             weights: &[f32],
             teams: usize,
             failed: &[bool],
-            observe: bool,
         ) {
-            run_lanes::<$math>(s, domain, world, weights, teams, failed, observe)
+            run_lanes::<$math>(s, domain, world, weights, teams, failed)
         }
     };
 }
@@ -244,6 +230,20 @@ entry!(run_fast_avx512, Avx512Fast, "avx512f,avx512vl,avx512dq,avx2,fma");
 entry!(run_fast_avx2, Avx2Fast, "avx2,fma");
 entry!(run_exact_avx512, ExactAvx512, "avx512f,avx512vl,avx512dq,avx2");
 entry!(run_exact_avx2, ExactAvx2, "avx2");
+
+/// The observation pass compiled with each feature set (exact data movement only).
+macro_rules! observe_entry {
+    ($name:ident, $math:ty, $features:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(s: &mut LaneRollout, world: &World, params: &RewardParams, teams: usize) {
+            observe::<$math>(s, world, params, teams)
+        }
+    };
+}
+
+observe_entry!(observe_avx512, ExactAvx512, "avx512f,avx512vl,avx512dq,avx2");
+observe_entry!(observe_avx2, ExactAvx2, "avx2");
 
 /// The body every variant compiles; `inline(always)` so it takes the caller's target features.
 #[inline(always)]
@@ -254,7 +254,6 @@ fn run_lanes<M: LaneMath>(
     weights: &[f32],
     teams: usize,
     failed: &[bool],
-    observe_too: bool,
 ) {
     let n = world.n_rovers();
     let nw = domain.n_weights();
@@ -297,12 +296,6 @@ fn run_lanes<M: LaneMath>(
         motion::<M>(s, domain, failed);
         s.traj_x[t * n..(t + 1) * n].copy_from_slice(&s.x);
         s.traj_y[t * n..(t + 1) * n].copy_from_slice(&s.y);
-    }
-    if observe_too {
-        observe::<M>(s, world, &domain.reward, teams);
-    } else {
-        // No stale lists from an earlier run.
-        s.observed.iter_mut().for_each(Vec::clear);
     }
 }
 

@@ -20,6 +20,18 @@ pub type Lanes = [f32; LANES];
 pub type LaneIds = [u32; LANES];
 const ZERO: Lanes = [0.0; LANES];
 
+/// The lane mask of `b`: all ones, or 0.
+#[inline(always)]
+pub(crate) fn lane_mask(b: bool) -> u32 {
+    0u32.wrapping_sub(u32::from(b))
+}
+
+/// `a` where the lane mask `m` is all ones, `b` where it is 0, bit for bit.
+#[inline(always)]
+pub(crate) fn pick_bits(m: u32, a: f32, b: f32) -> f32 {
+    f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
+}
+
 /// Lane-wise operations of the rollout. The provided methods are the exact ones (correctly
 /// rounded operations in the scalar rollout's order); the fast variants override the
 /// arithmetic, and every wide variant overrides the data movement ([`LaneMath::transpose`],
@@ -118,7 +130,7 @@ pub trait LaneMath {
     fn less(a: &Lanes, b: &Lanes) -> LaneIds {
         let mut m = [0; LANES];
         for l in 0..LANES {
-            m[l] = 0u32.wrapping_sub(u32::from(a[l] < b[l]));
+            m[l] = lane_mask(a[l] < b[l]);
         }
         m
     }
@@ -128,7 +140,7 @@ pub trait LaneMath {
     fn equal(ids: &LaneIds, id: u32) -> LaneIds {
         let mut m = [0; LANES];
         for l in 0..LANES {
-            m[l] = 0u32.wrapping_sub(u32::from(ids[l] == id));
+            m[l] = lane_mask(ids[l] == id);
         }
         m
     }
@@ -137,7 +149,7 @@ pub trait LaneMath {
     #[inline(always)]
     fn pick(m: &LaneIds, mut a: Lanes, b: Lanes) -> Lanes {
         for l in 0..LANES {
-            a[l] = f32::from_bits((a[l].to_bits() & m[l]) | (b[l].to_bits() & !m[l]));
+            a[l] = pick_bits(m[l], a[l], b[l]);
         }
         a
     }
@@ -291,12 +303,7 @@ impl LaneMath for ExactAvx512 {
     fn less(a: &Lanes, b: &Lanes) -> LaneIds {
         use std::arch::x86_64::*;
         // SAFETY: 16 writable `u32`s; the caller runs with AVX-512F.
-        unsafe {
-            let m = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(avx512::load(*a), avx512::load(*b));
-            let mut out = [0; LANES];
-            _mm512_storeu_si512(out.as_mut_ptr().cast(), _mm512_maskz_set1_epi32(m, -1));
-            out
-        }
+        unsafe { avx512::lane_masks(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(avx512::load(*a), avx512::load(*b))) }
     }
 
     #[inline(always)]
@@ -305,10 +312,7 @@ impl LaneMath for ExactAvx512 {
         // SAFETY: 16 readable and writable `u32`s; the caller runs with AVX-512F.
         unsafe {
             let ids = _mm512_loadu_si512(ids.as_ptr().cast());
-            let m = _mm512_cmpeq_epi32_mask(ids, _mm512_set1_epi32(id as i32));
-            let mut out = [0; LANES];
-            _mm512_storeu_si512(out.as_mut_ptr().cast(), _mm512_maskz_set1_epi32(m, -1));
-            out
+            avx512::lane_masks(_mm512_cmpeq_epi32_mask(ids, _mm512_set1_epi32(id as i32)))
         }
     }
 
@@ -367,6 +371,15 @@ mod avx512 {
         // SAFETY: `v` is 16 writable floats; the caller runs with AVX-512F.
         unsafe { _mm512_storeu_ps(v.as_mut_ptr(), x) };
         v
+    }
+
+    /// The lane masks (all ones, or 0) of the bits of `m`.
+    #[inline(always)]
+    pub(super) unsafe fn lane_masks(m: __mmask16) -> super::LaneIds {
+        let mut out = [0; 16];
+        // SAFETY: `out` is 16 writable `u32`s; the caller runs with AVX-512F.
+        unsafe { _mm512_storeu_si512(out.as_mut_ptr().cast(), _mm512_maskz_set1_epi32(m, -1)) };
+        out
     }
 
     #[inline(always)]

@@ -45,6 +45,7 @@ fn lane_trajectories_equal_the_scalar_rollout_bit_for_bit() {
             for kernel in Kernel::ALL.into_iter().filter(|k| *k != Kernel::Scalar && k.exact() && k.available()) {
                 let mut lanes = LaneRollout::new();
                 lanes.run(kernel, &d, &world, &w, LANES, &failed);
+                lanes.observe(kernel != Kernel::Baseline, &world, &d.reward, LANES);
                 let mut scalar = Rollout::new();
                 for l in 0..LANES {
                     let (mut expected, mut got) = (Trajectory::default(), Trajectory::default());

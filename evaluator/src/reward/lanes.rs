@@ -21,14 +21,14 @@ use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardPara
 
 use super::one_type::{COPY_ORDER, MAX_REQUIREMENT, outcome};
 use super::{PoiView, counted_states, radius_threshold};
-use crate::lanemath::{Exact, LANES, LaneMath, Lanes};
+use crate::lanemath::{Exact, LANES, LaneIds, LaneMath, Lanes, pick_bits};
 #[cfg(target_arch = "x86_64")]
 use crate::lanemath::{ExactAvx2, ExactAvx512};
 
 const ZERO: Lanes = [0.0; LANES];
 const FAR: Lanes = [f32::INFINITY; LANES];
 /// The rover index of an empty slot: no rover has it.
-const NOBODY: [u32; LANES] = [u32::MAX; LANES];
+const NOBODY: LaneIds = [u32::MAX; LANES];
 
 /// Reusable state of the lane path; steady state allocates nothing.
 #[derive(Clone, Debug, Default)]
@@ -151,14 +151,8 @@ fn score_by_need<M: LaneMath>(s: &mut LaneScorer, group: Group<'_>, out: &mut [A
     by_need!((1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 7), (7, 8), (8, 9), (9, 10))
 }
 
-// Lane masks are `0` or all ones and select with `&` and `|` ([`pick`]): the vectoriser kept
-// them in vector registers (`bool` lanes it did not).
-
-/// `a` where `m` is all ones, `b` where it is 0.
-#[inline(always)]
-fn pick(m: u32, a: f32, b: f32) -> f32 {
-    f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
-}
+// Lane masks are `0` or all ones and select with `&` and `|` ([`pick_bits`]): the vectoriser
+// kept them in vector registers (`bool` lanes it did not).
 
 /// Inserts rover `j` at distances `d` into each lane's ascending `top` (and its rovers `who`):
 /// slot `k` takes the one below it where `d` is closer than that one, `d` where `d` is closer
@@ -168,10 +162,10 @@ fn pick(m: u32, a: f32, b: f32) -> f32 {
 /// carried form, a swap down the slots, was vectorised wrongly by rustc 1.95 / LLVM 22 at
 /// `opt-level = 2` for AVX2: the carried rover was lost.)
 #[inline(always)]
-fn insert<M: LaneMath, const S: usize>(top: &mut [Lanes; S], who: &mut [[u32; LANES]; S], d: &Lanes, j: u32) {
+fn insert<M: LaneMath, const S: usize>(top: &mut [Lanes; S], who: &mut [LaneIds; S], d: &Lanes, j: u32) {
     // The compares through `M`: as a lane loop, this loop was vectorised across the slots,
     // with a gather and a scatter per lane.
-    let mut closer = [[0u32; LANES]; S];
+    let mut closer: [LaneIds; S] = [[0; LANES]; S];
     for (closer, slot) in closer.iter_mut().zip(top.iter()) {
         *closer = M::less(d, slot);
     }
@@ -179,12 +173,12 @@ fn insert<M: LaneMath, const S: usize>(top: &mut [Lanes; S], who: &mut [[u32; LA
         let (mut slot, mut slot_id) = (top[k], who[k]);
         for l in 0..LANES {
             let here = closer[k][l];
-            slot[l] = pick(here, d[l], slot[l]);
+            slot[l] = pick_bits(here, d[l], slot[l]);
             slot_id[l] = (j & here) | (slot_id[l] & !here);
             if k > 0 {
                 // Closer than the one below too: that one moves up.
                 let shift = closer[k - 1][l];
-                slot[l] = pick(shift, top[k - 1][l], slot[l]);
+                slot[l] = pick_bits(shift, top[k - 1][l], slot[l]);
                 slot_id[l] = (who[k - 1][l] & shift) | (slot_id[l] & !shift);
             }
         }
