@@ -352,9 +352,7 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
                     add_row(&mut sum, row);
                 }
                 base = block_values(value, scale, &sum, &count, NEED as u32);
-                for l in 0..LANES {
-                    best[l] = if base[l] > best[l] { base[l] } else { best[l] };
-                }
+                best = M::max(base, best);
             }
             if !counterfactuals {
                 continue;
@@ -417,11 +415,7 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
             // (a rover that never ranks here keeps the real aggregate, `untouched`).
             for (i, kept) in untouched.iter().enumerate() {
                 for (total, changed) in totals[i * V..(i + 1) * V].iter_mut().zip(&touched[i * V..(i + 1) * V]) {
-                    let mut sum = *total;
-                    for l in 0..LANES {
-                        sum[l] += if changed[l] > kept[l] { changed[l] } else { kept[l] };
-                    }
-                    *total = sum;
+                    add_row(total, &M::max(*changed, *kept));
                 }
             }
         }
