@@ -79,6 +79,15 @@ fn nice_of(pid: u32) -> i32 {
     rest.split_whitespace().nth(16).unwrap().parse().unwrap()
 }
 
+/// Every learner start cleans the files of dead learners. Each test holds this shared while
+/// it may start one; the learner-killed test holds it alone while it checks what its killed
+/// learner left, which a concurrent start would already have cleaned.
+static STARTS: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn starts() -> std::sync::RwLockReadGuard<'static, ()> {
+    STARTS.read().unwrap_or_else(|e| e.into_inner())
+}
+
 fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
     let start = Instant::now();
     while !ok() {
@@ -89,6 +98,7 @@ fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
 
 #[test]
 fn same_seed_same_curves_in_process_and_with_one_and_two_evaluator_processes() {
+    let _starts = starts();
     let dir = temp("determinism");
     let exp = experiment(&dir, 40, 3);
     let exp = exp.to_str().unwrap();
@@ -112,6 +122,7 @@ fn same_seed_same_curves_in_process_and_with_one_and_two_evaluator_processes() {
 
 #[test]
 fn an_evaluator_killed_mid_run_loses_nothing() {
+    let _starts = starts();
     let dir = temp("kill-evaluator");
     let exp = experiment(&dir, 400, 4);
     let exp = exp.to_str().unwrap();
@@ -175,13 +186,13 @@ fn a_killed_learner_takes_its_evaluators_and_its_files_are_cleaned_at_the_next_s
     wait_for("two evaluators", Duration::from_secs(20), || evaluator_children(learner).len() == 2);
     let evaluators = evaluator_children(learner);
     std::thread::sleep(Duration::from_millis(300));
-    assert!(!files_of(&service).is_empty(), "the running learner's files");
+    // No other test starts a learner from here on (see `STARTS`).
+    let _alone = STARTS.write().unwrap_or_else(|e| e.into_inner());
     child.kill().unwrap();
     child.wait().unwrap();
     wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
-    // What the killed learner held is still there, until the next start cleans it; a learner
-    // that another test of this binary starts meanwhile is such a start too, and may have.
-    let _cleaned_by_a_concurrent_start = files_of(&service).is_empty();
+    // What the killed learner held is still there, until the next start cleans it.
+    assert!(!files_of(&service).is_empty(), "expected the killed learner's files to be left");
     run_ok(&[
         "run",
         exp.to_str().unwrap(),
@@ -226,6 +237,7 @@ impl Drop for RawLearner {
 
 #[test]
 fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
+    let _starts = starts();
     let service = format!("raw-{}", std::process::id());
     let _clean = CleanFiles(service.clone());
     let names = ServiceNames::new(&service).unwrap();
@@ -332,6 +344,7 @@ fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
 
 #[test]
 fn too_little_shared_memory_is_a_clear_error_at_start() {
+    let _starts = starts();
     let mut options = PoolOptions::new(1);
     options.sizing = Sizing { max_batch_floats: 1 << 40, ..DEFAULT_SIZING };
     options.executable = Some(evaluator_exe());
@@ -341,6 +354,7 @@ fn too_little_shared_memory_is_a_clear_error_at_start() {
 
 #[test]
 fn an_evaluator_started_by_hand_attaches_to_a_running_learner() {
+    let _starts = starts();
     use stepstone::eval::{Backend, InProcess};
     use stepstone_shared::RewardKind;
     let service = format!("hand-{}", std::process::id());
@@ -378,6 +392,7 @@ fn an_evaluator_started_by_hand_attaches_to_a_running_learner() {
 
 #[test]
 fn batches_split_into_several_samples_equal_in_process_on_both_write_paths() {
+    let _starts = starts();
     use stepstone::eval::{Backend, InProcess};
     use stepstone_evaluator::Kernel;
     use stepstone_shared::RewardKind;
