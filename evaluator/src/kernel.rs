@@ -19,7 +19,7 @@ use stepstone_shared::{Domain, RewardParams, WorldBounds};
 pub use crate::lanemath::LANES;
 #[cfg(target_arch = "x86_64")]
 use crate::lanemath::{Avx2Fast, Avx512Fast, ExactAvx2, ExactAvx512};
-use crate::lanemath::{Exact, LaneMath, Lanes};
+use crate::lanemath::{Exact, LaneBuf, LaneMath, Lanes};
 use crate::reward::{Observed, counted_states, distances, radius_threshold};
 use crate::rollout::{MIN_TURN_STEP, N_INPUTS, N_OUTPUTS};
 use crate::trajectory::Trajectory;
@@ -103,25 +103,25 @@ pub(crate) fn has_avx512() -> bool {
 /// allocates nothing.
 #[derive(Clone, Debug, Default)]
 pub struct LaneRollout {
-    x: Vec<Lanes>,
-    y: Vec<Lanes>,
-    cos: Vec<Lanes>,
-    sin: Vec<Lanes>,
+    x: LaneBuf,
+    y: LaneBuf,
+    cos: LaneBuf,
+    sin: LaneBuf,
     /// `n_rovers x n_weights`, lane `l` = team `l`; each rover's `W1` input-major.
-    weights: Vec<Lanes>,
-    hidden: Vec<Lanes>,
-    outputs: Vec<Lanes>,
+    weights: LaneBuf,
+    hidden: LaneBuf,
+    outputs: LaneBuf,
     /// Where each weight of a team goes in `weights` (see [`weight_places`]), and for which
     /// `(n_rovers, hidden)`.
     places: Vec<u32>,
     places_for: (usize, usize),
     /// `n x n`: `1 / max(|p_k - p_j|, d_min)` of every rover pair, computed once per pair.
-    pair_inv: Vec<Lanes>,
+    pair_inv: LaneBuf,
     /// `(T + 1) x n` positions.
-    traj_x: Vec<Lanes>,
-    traj_y: Vec<Lanes>,
+    traj_x: LaneBuf,
+    traj_y: LaneBuf,
     /// Scratch of the observation pass: squared POI distances and radius masks per rover.
-    d2: Vec<Lanes>,
+    d2: LaneBuf,
     masks: Vec<u32>,
     /// Per lane: the observations of the last run, as [`crate::reward::observe`] lists them.
     observed: Vec<Vec<Observed>>,
@@ -289,9 +289,10 @@ fn run_lanes<M: LaneMath>(
     for t in 1..=domain.steps {
         pair_distances::<M>(s, d_min);
         // The standard policy's 9 units as a constant: the units' sums then live in registers.
+        let reverse = t % 2 == 0;
         match hidden {
-            9 => sense_and_decide::<M, 9>(s, world, d_min, hidden, nw),
-            _ => sense_and_decide::<M, 0>(s, world, d_min, hidden, nw),
+            9 => sense_and_decide::<M, 9>(s, world, d_min, hidden, nw, reverse),
+            _ => sense_and_decide::<M, 0>(s, world, d_min, hidden, nw, reverse),
         }
         motion::<M>(s, domain, failed);
         s.traj_x[t * n..(t + 1) * n].copy_from_slice(&s.x);
@@ -389,9 +390,12 @@ fn sense_and_decide<M: LaneMath, const H: usize>(
     d_min: f32,
     hidden: usize,
     nw: usize,
+    reverse: bool,
 ) {
     let mut fixed = [ZERO; H];
-    for j in 0..s.n_rovers {
+    let n = s.n_rovers;
+    for i in 0..n {
+        let j = if reverse { n - 1 - i } else { i };
         let inputs = sense::<M>(s, world, j, d_min);
         let h: &mut [Lanes] = if H > 0 { &mut fixed } else { &mut s.hidden[..hidden] };
         let [a, b] = policy::<M>(&s.weights[j * nw..(j + 1) * nw], &inputs, h);

@@ -20,6 +20,61 @@ pub type Lanes = [f32; LANES];
 pub type LaneIds = [u32; LANES];
 const ZERO: Lanes = [0.0; LANES];
 
+/// One lane row on a cache line of its own.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C, align(64))]
+struct Row(Lanes);
+
+/// A growable buffer of lane rows, each on a 64-byte boundary: a `Vec<Lanes>` is only
+/// 4-byte aligned, so every 64-byte load or store of a row touched two cache lines (the
+/// allocator's 16-byte blocks put them 16 or 48 bytes off). Derefs to `[Lanes]`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LaneBuf(Vec<Row>);
+
+impl LaneBuf {
+    pub fn new() -> LaneBuf {
+        LaneBuf::default()
+    }
+
+    /// Resizes to `len` rows, new ones `value`; keeps its allocation when it shrinks.
+    pub fn resize(&mut self, len: usize, value: Lanes) {
+        self.0.resize(len, Row(value));
+    }
+
+    /// Empties it, keeping its allocation.
+    pub fn clear(&mut self) {
+        self.0.clear();
+    }
+}
+
+impl<'a> IntoIterator for &'a LaneBuf {
+    type Item = &'a Lanes;
+    type IntoIter = std::slice::Iter<'a, Lanes>;
+
+    fn into_iter(self) -> Self::IntoIter {
+        self.iter()
+    }
+}
+
+impl std::ops::Deref for LaneBuf {
+    type Target = [Lanes];
+
+    fn deref(&self) -> &[Lanes] {
+        // SAFETY: `Row` is `repr(C)` around one `Lanes` and exactly its size (64 bytes, no
+        // padding), so `len` rows are `len` lane arrays, and more aligned than they need.
+        unsafe { std::slice::from_raw_parts(self.0.as_ptr().cast::<Lanes>(), self.0.len()) }
+    }
+}
+
+impl std::ops::DerefMut for LaneBuf {
+    fn deref_mut(&mut self) -> &mut [Lanes] {
+        // SAFETY: as in `deref`; the borrow of `self.0` is unique.
+        unsafe { std::slice::from_raw_parts_mut(self.0.as_mut_ptr().cast::<Lanes>(), self.0.len()) }
+    }
+}
+
+const _: () = assert!(size_of::<Row>() == size_of::<Lanes>() && align_of::<Row>() == 64);
+
 /// The lane mask of `b`: all ones, or 0.
 #[inline(always)]
 pub(crate) fn lane_mask(b: bool) -> u32 {
@@ -339,11 +394,13 @@ impl LaneMath for ExactAvx512 {
     }
 }
 
-/// `2^f` on `|f| <= 1/2`: `1 + f P(f)` with Cephes' `exp2f` coefficients (relative error
-/// about 2e-7), highest first.
+/// `2^f` on `0 <= f < 1`: `1 + f P(f)`, `P` of degree 4 fitted for the least largest relative
+/// error (8.2e-8 in exact arithmetic, about 1.2e-7 evaluated in `f32` with FMAs), highest
+/// first. With `f = t - floor(t)`, `2^t = 2^f 2^floor(t)`: one `vreduceps` gives `f` and
+/// `vscalefps` takes `floor(t)` by itself.
 #[cfg(target_arch = "x86_64")]
-#[allow(clippy::approx_constant, clippy::excessive_precision)] // minimax, not ln 2; as published
-const EXP2_POLY: [f32; 6] = [1.535_336_2e-4, 1.339_887_4e-3, 9.618_437_4e-3, 5.550_332_5e-2, 0.240_226_48, 0.693_147_2];
+#[allow(clippy::excessive_precision)]
+const EXP2_POLY: [f32; 5] = [1.867_130_05e-3, 9.017_030_708e-3, 5.579_991_266e-2, 0.240_164_443_9, 0.693_151_295_2];
 /// Sigmoid arguments are clamped to `|x log2 e| <= 100`: beyond, `f32` sigmoids are 0 or 1
 /// to within 1e-30, and `2^t` stays far from overflow and subnormals.
 #[cfg(target_arch = "x86_64")]
@@ -417,16 +474,22 @@ mod avx512 {
             return super::transpose_scalar(rows, row_len, out, place, 0);
         }
         let blocks = out.len().min(row_len).min(place.len()) / 16;
+        // Lanes past `teams` are zero, as in the scalar transpose: masked loads with an empty
+        // mask, which touch no memory. (A loop of `teams` loads kept the rows on the stack.)
+        let mut masks = [0 as __mmask16; 16];
+        for m in masks.iter_mut().take(teams) {
+            *m = 0xFFFF;
+        }
         for b in 0..blocks {
             // SAFETY: lane l < teams reads rows[l * row_len + 16 b .. + 16], inside `rows`
-            // since 16 b + 16 <= row_len; the caller runs with AVX-512F.
+            // since 16 b + 16 <= row_len; the other lanes read nothing; the caller runs with
+            // AVX-512F.
             unsafe {
                 // Plain loops, not `std::array::from_fn`: its closures were compiled apart,
-                // without AVX-512, and every load became a function call. Lanes past `teams`
-                // are zero, as in the scalar transpose.
+                // without AVX-512, and every load became a function call.
                 let mut r = [_mm512_setzero_ps(); 16];
-                for (l, row) in r.iter_mut().enumerate().take(teams) {
-                    *row = _mm512_loadu_ps(rows.as_ptr().add(l * row_len + 16 * b));
+                for (l, row) in r.iter_mut().enumerate() {
+                    *row = _mm512_maskz_loadu_ps(masks[l], rows.as_ptr().wrapping_add(l * row_len + 16 * b));
                 }
                 // Stage 1, within 128-bit lanes: pairs of rows interleaved.
                 let mut t = [_mm512_setzero_ps(); 16];
@@ -477,13 +540,14 @@ mod avx512 {
             // `|t|` clamped, the sign kept: one `vrangeps` for a `max` and a `min` (immediate
             // `0b00_10`: the smaller magnitude, with the sign of `t`).
             let t = _mm512_range_ps::<0b0010>(t, _mm512_set1_ps(EXP2_LIMIT));
-            let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
-            let f = _mm512_sub_ps(t, n);
+            // `f = t - floor(t)` (immediate: no fraction bits kept, rounding down, no
+            // precision exception), exact; `scalef` multiplies by `2^floor(t)`.
+            let f = _mm512_reduce_ps::<0b0000_1001>(t);
             let mut p = _mm512_set1_ps(EXP2_POLY[0]);
             for &c in &EXP2_POLY[1..] {
                 p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
             }
-            let e = _mm512_scalef_ps(_mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0)), n);
+            let e = _mm512_scalef_ps(_mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0)), t);
             let d = _mm512_add_ps(e, _mm512_set1_ps(1.0));
             let r = _mm512_rcp14_ps(d);
             _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)))
@@ -686,7 +750,7 @@ mod avx2 {
         // SAFETY: register-only intrinsics; the caller runs with AVX2 and FMA.
         unsafe {
             let t = _mm256_min_ps(_mm256_max_ps(t, _mm256_set1_ps(-EXP2_LIMIT)), _mm256_set1_ps(EXP2_LIMIT));
-            let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+            let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(t);
             let f = _mm256_sub_ps(t, n);
             let mut p = _mm256_set1_ps(EXP2_POLY[0]);
             for &c in &EXP2_POLY[1..] {
@@ -880,6 +944,54 @@ mod tests {
         if crate::kernel::has_avx512() {
             // SAFETY: the CPU has AVX-512F/VL/DQ and AVX2 (checked just above).
             unsafe { check_selects_avx512() };
+        }
+    }
+
+    /// The largest absolute error of `M::sigmoid` against `f64` on `x` in `[-120, 120]`, and
+    /// the largest relative one on `[-16, 120]` (further down, the rounding of `x log2 e`
+    /// alone is a relative `2^-24 |x|`), in steps of 1/16,000, which land on the polynomial's
+    /// interval ends too.
+    fn sigmoid_error<M: LaneMath>() -> (f64, f64) {
+        let (mut absolute, mut relative) = (0.0f64, 0.0f64);
+        for start in (-1_920_000..1_920_000).step_by(LANES) {
+            let x: Lanes = std::array::from_fn(|l| (start + l as i32) as f32 / 16_000.0);
+            for (x, got) in x.iter().zip(M::sigmoid(x)) {
+                let want = 1.0 / (1.0 + (-(*x as f64)).exp());
+                absolute = absolute.max((got as f64 - want).abs());
+                if *x >= -16.0 {
+                    relative = relative.max((got as f64 - want).abs() / want);
+                }
+            }
+        }
+        (absolute, relative)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn sigmoid_error_avx2() -> (f64, f64) {
+        sigmoid_error::<Avx2Fast>()
+    }
+
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+    fn sigmoid_error_avx512() -> (f64, f64) {
+        sigmoid_error::<Avx512Fast>()
+    }
+
+    #[test]
+    #[allow(clippy::print_stderr)] // the measured errors, for `--nocapture`
+    fn fast_sigmoids_are_within_a_few_ulps() {
+        let check = |name: &str, (absolute, relative): (f64, f64)| {
+            eprintln!("{name} sigmoid: absolute error {absolute:e}, relative {relative:e}");
+            assert!(absolute < 2.5e-7 && relative < 1.2e-6, "{name} sigmoid: errors {absolute:e}, {relative:e}");
+        };
+        // The exact one, for scale: its own `exp` and correctly rounded operations.
+        check("exact", sigmoid_error::<Exact>());
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA checked just above.
+            check("avx2", unsafe { sigmoid_error_avx2() });
+        }
+        if crate::kernel::has_avx512() {
+            // SAFETY: the CPU has AVX-512F/VL/DQ, AVX2 and FMA (checked just above).
+            check("avx512", unsafe { sigmoid_error_avx512() });
         }
     }
 

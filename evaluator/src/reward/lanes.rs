@@ -21,7 +21,7 @@ use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardPara
 
 use super::one_type::{COPY_ORDER, MAX_REQUIREMENT, outcome};
 use super::{PoiView, counted_states, radius_threshold};
-use crate::lanemath::{Exact, LANES, LaneIds, LaneMath, Lanes, pick_bits};
+use crate::lanemath::{Exact, LANES, LaneBuf, LaneIds, LaneMath, Lanes, pick_bits};
 #[cfg(target_arch = "x86_64")]
 use crate::lanemath::{ExactAvx2, ExactAvx512};
 
@@ -40,17 +40,17 @@ pub struct LaneScorer {
     boxes: Vec<[f32; 4]>,
     /// Per rover, of the POI at hand: the maximum real value over the states where the rover
     /// is not one of the `req` closest (the states its change leaves alone).
-    untouched: Vec<Lanes>,
+    untouched: LaneBuf,
     /// Per rover and variant, of the POI at hand: the maximum changed value over the states
     /// where it is one of the `req` closest.
-    touched: Vec<Lanes>,
+    touched: LaneBuf,
     /// Per rover and variant: the changed team's `G`, summed POI by POI.
-    totals: Vec<Lanes>,
+    totals: LaneBuf,
     /// Per rover: the lanes where it observes some POI at some counted state.
     observes: Vec<u32>,
     /// Of the (POI, state) at hand: each rover's squared distances and radius mask (the lanes
     /// where it is within the radius; 0 for a rover no lane has there).
-    d2: Vec<Lanes>,
+    d2: LaneBuf,
     masks: Vec<u32>,
 }
 
