@@ -289,6 +289,9 @@ fn run_lanes<M: LaneMath>(
     for t in 1..=domain.steps {
         pair_distances::<M>(s, d_min);
         // The standard policy's 9 units as a constant: the units' sums then live in registers.
+        // Rovers last to first every other step: the step then starts on the weights the step
+        // before used last, which are still in L1 (the order changes no bit: every rover
+        // senses the positions from before this step's motion).
         let reverse = t % 2 == 0;
         match hidden {
             9 => sense_and_decide::<M, 9>(s, world, d_min, hidden, nw, reverse),
@@ -381,8 +384,8 @@ fn pair_distances<M: LaneMath>(s: &mut LaneRollout, d_min: f32) {
 /// Senses and runs the policy of one rover after the other, into `s.outputs`: the same work
 /// as every sensing and then every policy, with a rover's policy (long chains of dependent
 /// operations on weights that come from L2) next to the following rover's independent
-/// sensing, and no buffer of inputs. `H > 0` is the number of units, known at compile time;
-/// `H = 0` takes it from `hidden`.
+/// sensing, and no buffer of inputs; `reverse` takes the rovers last to first. `H > 0` is
+/// the number of units, known at compile time; `H = 0` takes it from `hidden`.
 #[inline(always)]
 fn sense_and_decide<M: LaneMath, const H: usize>(
     s: &mut LaneRollout,
