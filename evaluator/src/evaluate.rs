@@ -225,12 +225,12 @@ impl Evaluator {
         // Scored in the lanes straight from the trajectories where the lane path handles the
         // setting; otherwise from each lane's observation list. The same bits either way.
         let in_lanes = LaneScorer::handles(params);
+        // The widest vectors this CPU has, except for the baseline kernel (the same bits).
+        let wide = self.kernel != Kernel::Baseline;
         let mut teams = 0;
         for (g, (weights, agents)) in batch.weights.chunks(LANES * team_len).zip(out.chunks_mut(LANES * n)).enumerate()
         {
             teams = weights.len() / team_len;
-            // The widest vectors this CPU has, except for the baseline kernel (the same bits).
-            let wide = self.kernel != Kernel::Baseline;
             self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
             if in_lanes {
                 let (xs, ys) = self.lanes.positions();

@@ -32,10 +32,6 @@ struct Row(Lanes);
 pub struct LaneBuf(Vec<Row>);
 
 impl LaneBuf {
-    pub fn new() -> LaneBuf {
-        LaneBuf::default()
-    }
-
     /// Resizes to `len` rows, new ones `value`; keeps its allocation when it shrinks.
     pub fn resize(&mut self, len: usize, value: Lanes) {
         self.0.resize(len, Row(value));
@@ -395,8 +391,8 @@ impl LaneMath for ExactAvx512 {
 }
 
 /// `2^f` on `0 <= f < 1`: `1 + f P(f)`, `P` of degree 4 fitted for the least largest relative
-/// error (8.2e-8 in exact arithmetic, about 1.2e-7 evaluated in `f32` with FMAs), highest
-/// first. With `f = t - floor(t)`, `2^t = 2^f 2^floor(t)`: one `vreduceps` gives `f` and
+/// error (Lawson's iteration of weighted least squares on 4,000 Chebyshev nodes, in `f64`:
+/// 8.2e-8 in exact arithmetic, about 1.2e-7 evaluated in `f32` with FMAs), highest first. With `f = t - floor(t)`, `2^t = 2^f 2^floor(t)`: one `vreduceps` gives `f` and
 /// `vscalefps` takes `floor(t)` by itself.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::excessive_precision)]

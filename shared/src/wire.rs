@@ -210,6 +210,28 @@ pub type Ipc = ipc_threadsafe::Service;
 /// had just written.)
 const EVENT_ID_MAX: usize = 1;
 
+/// The service name of `what` in this run.
+fn service_name(names: &ServiceNames, what: &str) -> Result<ServiceName, String> {
+    names.name(what).as_str().try_into().map_err(|e| format!("service name {}: {e:?}", names.name(what)))
+}
+
+/// The settings every event service of a run shares (up to `listeners` listeners), for
+/// both sides to open or create with.
+fn event_service(
+    node: &Node<Ipc>,
+    name: &ServiceName,
+    sizing: &Sizing,
+    listeners: usize,
+) -> iceoryx2::service::builder::event::Builder<Ipc> {
+    let ports = sizing.max_evaluators + 2;
+    node.service_builder(name)
+        .event()
+        .event_id_max_value(EVENT_ID_MAX)
+        .max_notifiers(ports + 2)
+        .max_listeners(listeners)
+        .max_nodes(ports + 4)
+}
+
 /// The port factories of one run's services, opened or created with identical settings by
 /// both sides.
 pub struct Links {
@@ -222,9 +244,7 @@ pub struct Links {
 
 impl Links {
     pub fn open(node: &Node<Ipc>, names: &ServiceNames, sizing: &Sizing) -> Result<Links, String> {
-        let name = |what: &str| -> Result<ServiceName, String> {
-            names.name(what).as_str().try_into().map_err(|e| format!("service name {}: {e:?}", names.name(what)))
-        };
+        let name = |what: &str| service_name(names, what);
         let ports = sizing.max_evaluators + 2;
         let batches = node
             .service_builder(&name("batches")?)
@@ -266,12 +286,7 @@ impl Links {
             .open_or_create()
             .map_err(|e| format!("{}: {e:?}", names.name("worlds")))?;
         let event = |what: &str| -> Result<_, String> {
-            node.service_builder(&name(what)?)
-                .event()
-                .event_id_max_value(EVENT_ID_MAX)
-                .max_notifiers(ports + 2)
-                .max_listeners(ports + 2)
-                .max_nodes(ports + 4)
+            event_service(node, &name(what)?, sizing, ports + 2)
                 .open_or_create()
                 .map_err(|e| format!("{}: {e:?}", names.name(what)))
         };
@@ -290,16 +305,7 @@ impl Links {
         create: bool,
     ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, String> {
         let what = format!("done-{world_id}");
-        let name: ServiceName =
-            names.name(&what).as_str().try_into().map_err(|e| format!("service name {}: {e:?}", names.name(&what)))?;
-        let ports = sizing.max_evaluators + 2;
-        let builder = node
-            .service_builder(&name)
-            .event()
-            .event_id_max_value(EVENT_ID_MAX)
-            .max_notifiers(ports + 2)
-            .max_listeners(2)
-            .max_nodes(ports + 4);
+        let builder = event_service(node, &service_name(names, &what)?, sizing, 2);
         let failed = |e: &dyn std::fmt::Debug| format!("{}: {e:?}", names.name(&what));
         if create { builder.open_or_create().map_err(|e| failed(&e)) } else { builder.open().map_err(|e| failed(&e)) }
     }
