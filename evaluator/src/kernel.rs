@@ -117,6 +117,8 @@ pub struct LaneRollout {
     places_for: (usize, usize),
     /// `n x n`: `1 / max(|p_k - p_j|, d_min)` of every rover pair, computed once per pair.
     pair_inv: LaneBuf,
+    /// The POIs' values in the form [`LaneMath::value_form`] gives.
+    poi_values: Vec<f32>,
     /// `(T + 1) x n` positions.
     traj_x: LaneBuf,
     traj_y: LaneBuf,
@@ -276,6 +278,13 @@ fn run_lanes<M: LaneMath>(
         s.places_for = (n, hidden);
     }
     M::transpose(&weights[..teams * n * nw], n * nw, &mut s.weights, &s.places);
+    if M::SCALED_WEIGHTS {
+        // Through `M` (`0 + w k` is the product): as a lane loop, it was vectorised across
+        // the rows, with gathers and scatters.
+        for row in s.weights.iter_mut() {
+            *row = M::mul_add(ZERO, *row, [-std::f32::consts::LOG2_E; LANES]);
+        }
+    }
     for j in 0..n {
         let (c, sn) = ((world.start_heading[j] as f64).cos() as f32, (world.start_heading[j] as f64).sin() as f32);
         s.x[j] = [world.start_x[j]; LANES];
@@ -283,6 +292,8 @@ fn run_lanes<M: LaneMath>(
         s.cos[j] = [c; LANES];
         s.sin[j] = [sn; LANES];
     }
+    s.poi_values.clear();
+    s.poi_values.extend(world.poi_value.iter().map(|&v| M::value_form(v)));
     s.traj_x[..n].copy_from_slice(&s.x);
     s.traj_y[..n].copy_from_slice(&s.y);
     let d_min = domain.reward.min_distance;
@@ -374,7 +385,7 @@ fn pair_distances<M: LaneMath>(s: &mut LaneRollout, d_min: f32) {
             for l in 0..LANES {
                 (rx[l], ry[l]) = (xk[l] - xj[l], yk[l] - yj[l]);
             }
-            let inv = M::over_distance(1.0, M::norm2(rx, ry), d_min);
+            let inv = M::over_distance(M::value_form(1.0), M::norm2(rx, ry), d_min);
             pair_inv[j * n + k] = inv;
             pair_inv[k * n + j] = inv;
         }
@@ -411,7 +422,7 @@ fn sense_and_decide<M: LaneMath, const H: usize>(
 #[inline(always)]
 fn sense<M: LaneMath>(s: &LaneRollout, world: &World, j: usize, d_min: f32) -> [Lanes; N_INPUTS] {
     let n = s.n_rovers;
-    let pois = world.poi_x.iter().zip(&world.poi_y).zip(&world.poi_value);
+    let pois = world.poi_x.iter().zip(&world.poi_y).zip(&s.poi_values);
     let (xj, yj, cj, sj) = (s.x[j], s.y[j], s.cos[j], s.sin[j]);
     let (mut poi_acc, mut rover_acc) = ([ZERO; 4], [ZERO; 4]);
     let (mut rx, mut ry) = (ZERO, ZERO);
@@ -447,6 +458,31 @@ fn policy<M: LaneMath>(w: &[Lanes], inputs: &[Lanes; N_INPUTS], h: &mut [Lanes])
     let (w1, rest) = w.split_at(hidden * N_INPUTS);
     let (b1, rest) = rest.split_at(hidden);
     let (w2, b2) = rest.split_at(N_OUTPUTS * hidden);
+    let (w2a, w2b) = w2.split_at(hidden);
+    if M::SCALED_WEIGHTS {
+        // Weights scaled by `-log2 e`: the sums start at the bias and are the `t` of
+        // `1 / (1 + 2^t)` (other roundings than the scalar rollout's: a fast variant).
+        // (The first input's terms start the sums: a copy of the biases into `h` was a call
+        // to `memcpy`.)
+        let mut w1 = w1.chunks_exact(hidden);
+        for ((acc, &w), &b) in h.iter_mut().zip(w1.next().unwrap_or_default()).zip(b1) {
+            *acc = M::mul_add(b, w, inputs[0]);
+        }
+        for (&x, w1i) in inputs[1..].iter().zip(w1) {
+            for (acc, &w) in h.iter_mut().zip(w1i) {
+                *acc = M::mul_add(*acc, w, x);
+            }
+        }
+        for acc in h.iter_mut() {
+            *acc = M::logistic2(*acc);
+        }
+        let (mut a, mut b) = (b2[0], b2[1]);
+        for ((&wa, &wb), &hk) in w2a.iter().zip(w2b).zip(h.iter()) {
+            a = M::mul_add(a, wa, hk);
+            b = M::mul_add(b, wb, hk);
+        }
+        return [M::logistic2(a), M::logistic2(b)];
+    }
     // Inputs outer, units inner: the units' sums are independent chains the CPU overlaps
     // (unit after unit, each term waited on the one before). Each sum still adds its terms
     // in input order from zero, so the bits are the scalar rollout's.
@@ -459,7 +495,6 @@ fn policy<M: LaneMath>(w: &[Lanes], inputs: &[Lanes; N_INPUTS], h: &mut [Lanes])
     for (acc, &b1k) in h.iter_mut().zip(b1) {
         *acc = M::sigmoid(M::add(*acc, b1k));
     }
-    let (w2a, w2b) = w2.split_at(hidden);
     let (mut a, mut b) = (ZERO, ZERO);
     for ((&wa, &wb), &hk) in w2a.iter().zip(w2b).zip(h.iter()) {
         a = M::mul_add(a, wa, hk);

@@ -88,7 +88,14 @@ pub(crate) fn pick_bits(m: u32, a: f32, b: f32) -> f32 {
 /// arithmetic, and every wide variant overrides the data movement ([`LaneMath::transpose`],
 /// [`LaneMath::below`]) with the same results.
 pub trait LaneMath {
-    /// `value / max(sqrt(d2), d_min)`.
+    /// The form of a value that [`LaneMath::over_distance`] takes: the value itself in the
+    /// exact variants, half of it in the fast ones (their Newton step then needs no `0.5`).
+    #[inline(always)]
+    fn value_form(value: f32) -> f32 {
+        value
+    }
+
+    /// `value / max(sqrt(d2), d_min)`, for `value` in the form [`LaneMath::value_form`] gives.
     #[inline(always)]
     fn over_distance(value: f32, mut d2: Lanes, d_min: f32) -> Lanes {
         // Plain loops, not `std::array::from_fn`, here and below: closures are not inlined by
@@ -142,6 +149,21 @@ pub trait LaneMath {
     fn sigmoid(mut v: Lanes) -> Lanes {
         sigmoid_lanes(&mut v);
         v
+    }
+
+    /// Whether the lane kernel keeps the policies' weights scaled by `-log2 e`: each unit's
+    /// sum then starts at its (scaled) bias and goes straight into [`LaneMath::logistic2`],
+    /// with no bias added and no scaling after the sums. The exact variants keep the
+    /// scalar rollout's weights and order.
+    const SCALED_WEIGHTS: bool = false;
+
+    /// `1 / (1 + 2^t)`, the sigmoid of `-t ln 2` (what a unit with scaled weights gives).
+    #[inline(always)]
+    fn logistic2(mut t: Lanes) -> Lanes {
+        for l in 0..LANES {
+            t[l] *= -std::f32::consts::LN_2;
+        }
+        Self::sigmoid(t)
     }
 
     /// The heading `(cos, sin)` after a step `(dx, dy)`: `(dx, dy) / |(dx, dy)|` where the
@@ -207,7 +229,8 @@ pub trait LaneMath {
 
     /// Adds `value` to the quadrant accumulator of `(u, v)` (`u` along the heading, `v` to
     /// its left), lane by lane, without branches: quadrant 1 where `u <= 0 < v`, 2 where
-    /// `u < 0, v <= 0`, 3 where `u >= 0 > v`, 0 elsewhere.
+    /// `u < 0, v <= 0`, 3 where `u >= 0 > v`, 0 elsewhere (the fast variants: see
+    /// [`Avx512Fast::add_quadrant`]).
     #[inline(always)]
     fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
         for l in 0..LANES {
@@ -403,6 +426,14 @@ const EXP2_POLY: [f32; 5] = [1.867_130_05e-3, 9.017_030_708e-3, 5.579_991_266e-2
 const EXP2_LIMIT: f32 = 100.0;
 
 /// The AVX-512 fast arithmetic: `rsqrt14` / `rcp14` plus one Newton step, `scalef` for `2^n`.
+///
+/// Its quadrants (and [`Avx2Fast`]'s) come from two signs: 0 where `u >= 0, v >= 0`, 1 where
+/// `u < 0 <= v`, 2 where `u < 0, v < 0`, 3 where `u >= 0 > v`. That is the exact quadrants
+/// everywhere but on the rays `u = 0 < v` (0 here, 1 there) and `u < 0 = v` (1 here, 2
+/// there), where the variant's own rounding of `(u, v)` decides anyway; an object at the
+/// rover itself is in quadrant 0 in both. Each sum adds the same values in the same order
+/// as in the exact variants (the others add `+0`, which leaves a sum of non-negative values
+/// as it is).
 #[cfg(target_arch = "x86_64")]
 pub struct Avx512Fast;
 
@@ -554,12 +585,21 @@ mod avx512 {
 #[cfg(target_arch = "x86_64")]
 impl LaneMath for Avx512Fast {
     #[inline(always)]
+    fn value_form(value: f32) -> f32 {
+        0.5 * value
+    }
+
+    /// `value = v / 2`: `v / sqrt(x) = (value r) (3 - x r^2)` with `r` the estimate of
+    /// `1 / sqrt(x)`: the Newton step with the value folded in.
+    #[inline(always)]
     fn over_distance(value: f32, d2: Lanes, d_min: f32) -> Lanes {
         use std::arch::x86_64::*;
         // SAFETY: only inlined into kernels compiled with AVX-512F (see the module doc).
         unsafe {
-            let d2 = _mm512_max_ps(avx512::load(d2), _mm512_set1_ps(d_min * d_min));
-            avx512::store(_mm512_mul_ps(_mm512_set1_ps(value), avx512::rsqrt(d2)))
+            let x = _mm512_max_ps(avx512::load(d2), _mm512_set1_ps(d_min * d_min));
+            let r = _mm512_rsqrt14_ps(x);
+            let refine = _mm512_fnmadd_ps(_mm512_mul_ps(x, r), r, _mm512_set1_ps(3.0));
+            avx512::store(_mm512_mul_ps(_mm512_mul_ps(r, _mm512_set1_ps(value)), refine))
         }
     }
 
@@ -609,6 +649,14 @@ impl LaneMath for Avx512Fast {
         }
     }
 
+    const SCALED_WEIGHTS: bool = true;
+
+    #[inline(always)]
+    fn logistic2(t: Lanes) -> Lanes {
+        // SAFETY: as above.
+        unsafe { avx512::store(avx512::logistic2(avx512::load(t))) }
+    }
+
     #[inline(always)]
     fn turn(dx: Lanes, dy: Lanes, min_step: f32, cos: Lanes, sin: Lanes) -> (Lanes, Lanes) {
         use std::arch::x86_64::*;
@@ -628,9 +676,25 @@ impl LaneMath for Avx512Fast {
             )
         }
     }
+    /// Three compares, one split of `value` and four masked adds (the exact one takes six
+    /// compares, four mask operations and four masked adds), in the fast quadrants (see
+    /// [`Avx512Fast`]).
     #[inline(always)]
     fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
-        ExactAvx512::add_quadrant(acc, u, v, value)
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (u, v, value, zero) = (avx512::load(*u), avx512::load(*v), avx512::load(*value), _mm512_setzero_ps());
+            let right = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(u, zero);
+            let left = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(u, zero);
+            // `value` where `v >= 0`, `+0` elsewhere; and the rest, `value - upper`: exact.
+            let upper = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(v, zero), value);
+            let lower = _mm512_sub_ps(value, upper);
+            for (a, (m, x)) in acc.iter_mut().zip([(right, upper), (left, upper), (left, lower), (right, lower)]) {
+                let sum = avx512::load(*a);
+                *a = avx512::store(_mm512_mask_add_ps(sum, m, sum, x));
+            }
+        }
     }
 
     #[inline(always)]
@@ -767,6 +831,12 @@ mod avx2 {
 #[cfg(target_arch = "x86_64")]
 impl LaneMath for Avx2Fast {
     #[inline(always)]
+    fn value_form(value: f32) -> f32 {
+        0.5 * value
+    }
+
+    /// As [`Avx512Fast::over_distance`].
+    #[inline(always)]
     fn over_distance(value: f32, d2: Lanes, d_min: f32) -> Lanes {
         use std::arch::x86_64::*;
         // SAFETY: only inlined into kernels compiled with AVX2 and FMA (see the module doc).
@@ -774,8 +844,10 @@ impl LaneMath for Avx2Fast {
             // Loops over the two halves, not closures: closures are not inlined by force.
             let mut v = avx2::load(d2);
             for h in &mut v {
-                *h =
-                    _mm256_mul_ps(_mm256_set1_ps(value), avx2::rsqrt(_mm256_max_ps(*h, _mm256_set1_ps(d_min * d_min))));
+                let x = _mm256_max_ps(*h, _mm256_set1_ps(d_min * d_min));
+                let r = _mm256_rsqrt_ps(x);
+                let refine = _mm256_fnmadd_ps(_mm256_mul_ps(x, r), r, _mm256_set1_ps(3.0));
+                *h = _mm256_mul_ps(_mm256_mul_ps(r, _mm256_set1_ps(value)), refine);
             }
             avx2::store(v)
         }
@@ -838,6 +910,20 @@ impl LaneMath for Avx2Fast {
         }
     }
 
+    const SCALED_WEIGHTS: bool = true;
+
+    #[inline(always)]
+    fn logistic2(t: Lanes) -> Lanes {
+        // SAFETY: as above.
+        unsafe {
+            let mut t = avx2::load(t);
+            for h in &mut t {
+                *h = avx2::logistic2(*h);
+            }
+            avx2::store(t)
+        }
+    }
+
     #[inline(always)]
     fn turn(dx: Lanes, dy: Lanes, min_step: f32, cos: Lanes, sin: Lanes) -> (Lanes, Lanes) {
         use std::arch::x86_64::*;
@@ -854,6 +940,28 @@ impl LaneMath for Avx2Fast {
                 s_out[h] = _mm256_blendv_ps(s[h], _mm256_mul_ps(y[h], inv), turn);
             }
             (avx2::store(c_out), avx2::store(s_out))
+        }
+    }
+
+    /// The fast quadrants (see [`Avx512Fast`]) with vector masks: two compares, six `and`s
+    /// and four adds per half.
+    #[inline(always)]
+    fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let (u, v, value, zero) = (avx2::load(*u), avx2::load(*v), avx2::load(*value), _mm256_setzero_ps());
+            let mut sums = [avx2::load(acc[0]), avx2::load(acc[1]), avx2::load(acc[2]), avx2::load(acc[3])];
+            for h in 0..2 {
+                let right = _mm256_cmp_ps::<_CMP_GE_OQ>(u[h], zero);
+                let upper = _mm256_cmp_ps::<_CMP_GE_OQ>(v[h], zero);
+                let (up, low) = (_mm256_and_ps(upper, value[h]), _mm256_andnot_ps(upper, value[h]));
+                sums[0][h] = _mm256_add_ps(sums[0][h], _mm256_and_ps(right, up));
+                sums[1][h] = _mm256_add_ps(sums[1][h], _mm256_andnot_ps(right, up));
+                sums[2][h] = _mm256_add_ps(sums[2][h], _mm256_andnot_ps(right, low));
+                sums[3][h] = _mm256_add_ps(sums[3][h], _mm256_and_ps(right, low));
+            }
+            *acc = [avx2::store(sums[0]), avx2::store(sums[1]), avx2::store(sums[2]), avx2::store(sums[3])];
         }
     }
 
@@ -988,6 +1096,138 @@ mod tests {
         if crate::kernel::has_avx512() {
             // SAFETY: the CPU has AVX-512F/VL/DQ, AVX2 and FMA (checked just above).
             check("avx512", unsafe { sigmoid_error_avx512() });
+        }
+    }
+
+    /// The largest relative error of `M::over_distance` (with the value in `M::value_form`)
+    /// against `f64`, over squared distances from far below `d_min^2` (1e-4) to about 5e4.
+    fn over_distance_error<M: LaneMath>() -> f64 {
+        let (d_min, mut worst) = (1.0f32, 0.0f64);
+        for start in (0..200_000).step_by(LANES) {
+            let d2: Lanes = std::array::from_fn(|l| 1e-4 * 1.0001f32.powi(start + l as i32));
+            for value in [1.0f32, 0.37, 3.5] {
+                for (d2, got) in d2.iter().zip(M::over_distance(M::value_form(value), d2, d_min)) {
+                    let want = value as f64 / (*d2 as f64).sqrt().max(d_min as f64);
+                    worst = worst.max((got as f64 - want).abs() / want);
+                }
+            }
+        }
+        worst
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn over_distance_error_avx2() -> f64 {
+        over_distance_error::<Avx2Fast>()
+    }
+
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+    fn over_distance_error_avx512() -> f64 {
+        over_distance_error::<Avx512Fast>()
+    }
+
+    #[test]
+    #[allow(clippy::print_stderr)] // the measured errors, for `--nocapture`
+    fn fast_inverse_distances_are_within_a_few_ulps() {
+        let check = |name: &str, relative: f64| {
+            eprintln!("{name} value / distance: relative error {relative:e}");
+            assert!(relative < 5e-7, "{name} value / distance: relative error {relative:e}");
+        };
+        check("exact", over_distance_error::<Exact>());
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA checked just above.
+            check("avx2", unsafe { over_distance_error_avx2() });
+        }
+        if crate::kernel::has_avx512() {
+            // SAFETY: the CPU has AVX-512F/VL/DQ, AVX2 and FMA (checked just above).
+            check("avx512", unsafe { over_distance_error_avx512() });
+        }
+    }
+
+    /// `M`'s quadrant sums of `objects` (`(u, v, value)` per lane) against the exact ones:
+    /// the same bits, but for objects on the two rays where the fast quadrants differ, which
+    /// must land where [`Avx512Fast`] says.
+    fn check_fast_quadrants<M: LaneMath>() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        // A coordinate: often exactly zero (of either sign), else anything in [-2, 2).
+        let coordinate = |r: f32| match (r * 8.0) as u32 {
+            0 => 0.0,
+            1 => -0.0,
+            _ => 4.0 * r - 2.0,
+        };
+        let (mut off, mut on) = (0, 0);
+        for _ in 0..2000 {
+            let (mut fast, mut exact) = ([ZERO; 4], [ZERO; 4]);
+            let mut moved = [[0usize; 2]; LANES];
+            for _ in 0..16 {
+                let (mut u, mut v, mut value) = (ZERO, ZERO, ZERO);
+                for l in 0..LANES {
+                    (u[l], v[l], value[l]) = (coordinate(next()), coordinate(next()), 0.1 + next());
+                }
+                let (before, was) = (fast, exact);
+                M::add_quadrant(&mut fast, &u, &v, &value);
+                Exact::add_quadrant(&mut exact, &u, &v, &value);
+                for l in 0..LANES {
+                    let moves = (0..4).map(|q| fast[q][l] != before[q][l]).position(|x| x);
+                    let want = (0..4).map(|q| exact[q][l] != was[q][l]).position(|x| x);
+                    let ray = if u[l] == 0.0 && v[l] > 0.0 {
+                        Some((0, 1))
+                    } else if u[l] < 0.0 && v[l] == 0.0 {
+                        Some((1, 2))
+                    } else {
+                        None
+                    };
+                    match ray {
+                        Some((here, there)) => {
+                            assert_eq!((moves, want), (Some(here), Some(there)), "({}, {})", u[l], v[l]);
+                            moved[l] = [here, there];
+                            on += 1;
+                        }
+                        None => {
+                            assert_eq!(moves, want, "({}, {}): quadrant", u[l], v[l]);
+                            off += 1;
+                        }
+                    }
+                }
+                // The rest of the check compares sums: move the ray objects' values across.
+                for (l, [here, there]) in moved.iter_mut().enumerate() {
+                    if here != there {
+                        fast[*here][l] = before[*here][l];
+                        fast[*there][l] = exact[*there][l];
+                        *here = 0;
+                        *there = 0;
+                    }
+                }
+                assert_eq!(fast.map(|q| q.map(f32::to_bits)), exact.map(|q| q.map(f32::to_bits)));
+            }
+        }
+        assert!(on > 1000 && off > 100_000, "both kinds of objects: {on} on the rays, {off} off them");
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn check_fast_quadrants_avx2() {
+        check_fast_quadrants::<Avx2Fast>();
+    }
+
+    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+    fn check_fast_quadrants_avx512() {
+        check_fast_quadrants::<Avx512Fast>();
+    }
+
+    #[test]
+    fn fast_quadrants_are_the_exact_ones_off_two_rays() {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA checked just above.
+            unsafe { check_fast_quadrants_avx2() };
+        }
+        if crate::kernel::has_avx512() {
+            // SAFETY: the CPU has AVX-512F/VL/DQ, AVX2 and FMA (checked just above).
+            unsafe { check_fast_quadrants_avx512() };
         }
     }
 

@@ -21,7 +21,7 @@ use stepstone_shared::{AgentOutcome, DistanceAggregation, RewardKind, RewardPara
 
 use super::one_type::{COPY_ORDER, MAX_REQUIREMENT, outcome};
 use super::{PoiView, counted_states, radius_threshold};
-use crate::lanemath::{Exact, LANES, LaneBuf, LaneIds, LaneMath, Lanes, pick_bits};
+use crate::lanemath::{Exact, LANES, LaneBuf, LaneIds, LaneMath, Lanes, lane_mask, pick_bits};
 #[cfg(target_arch = "x86_64")]
 use crate::lanemath::{ExactAvx2, ExactAvx512};
 
@@ -52,6 +52,9 @@ pub struct LaneScorer {
     /// where it is within the radius; 0 for a rover no lane has there).
     d2: LaneBuf,
     masks: Vec<u32>,
+    /// Of the (POI, state) at hand: the rovers some lane has in the radius, then (from the
+    /// end) the others.
+    split: Vec<u32>,
 }
 
 impl LaneScorer {
@@ -290,7 +293,9 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
     };
     let counterfactuals = kind != RewardKind::G;
     let valid = if teams == LANES { u32::MAX } else { (1u32 << teams) - 1 };
-    let LaneScorer { boxes, untouched, touched, totals, observes, d2, masks, .. } = s;
+    let used: LaneIds = std::array::from_fn(|l| lane_mask(l < teams));
+    let LaneScorer { boxes, untouched, touched, totals, observes, d2, masks, split, .. } = s;
+    split.resize(n, 0);
     boxes.clear();
     boxes.extend(states.clone().map(|t| bounding_box(&xs[t * n..(t + 1) * n], &ys[t * n..(t + 1) * n])));
     d2.resize(n, ZERO);
@@ -321,16 +326,24 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
             if distances::<M>(x, y, px, py, threshold, valid, d2, masks) == 0 {
                 continue;
             }
+            // The rovers some lane has in the radius, in order, and the others: without a
+            // branch per rover (which lane has an observer is as good as random).
+            let (mut seen, mut unseen) = (0, n);
+            for (j, &inside) in masks.iter().enumerate() {
+                let at = if inside != 0 { seen } else { unseen - 1 };
+                split[at] = j as u32;
+                seen += usize::from(inside != 0);
+                unseen -= usize::from(inside == 0);
+            }
+            let (seen, unseen) = split.split_at(seen);
             // Each lane's `S` closest observers, ascending (clamped distances), and how many
             // observers it has.
             let mut top = [FAR; S];
             let mut who = [NOBODY; S];
             let mut count = [0u32; LANES];
-            for (j, (d2, &inside)) in d2.iter().zip(masks.iter()).enumerate() {
-                if inside == 0 {
-                    continue;
-                }
-                observes[j] |= inside;
+            for &j in seen {
+                let (d2, inside) = (&d2[j as usize], masks[j as usize]);
+                observes[j as usize] |= inside;
                 // The rover's clamped distance where it observes, infinity elsewhere (it then
                 // changes no slot).
                 let mut d = ZERO;
@@ -341,10 +354,16 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
                     d[l] = if seen { clamped } else { f32::INFINITY };
                     count[l] += u32::from(seen);
                 }
-                insert::<M, S>(&mut top, &mut who, &d, j as u32);
+                insert::<M, S>(&mut top, &mut who, &d, j);
             }
             // The most observers any lane has: a value that needs more is 0 in every lane.
-            let most = count[..teams].iter().copied().max().unwrap_or(0) as usize;
+            // (All lanes, the unused ones masked: over `count[..teams]`, it compiled to a
+            // loop with a scalar tail for part groups.)
+            let mut most = 0;
+            for l in 0..LANES {
+                most = most.max(count[l] & used[l]);
+            }
+            let most = most as usize;
             let mut base = ZERO;
             if most >= NEED {
                 let mut sum = ZERO;
@@ -385,11 +404,11 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
             // rover no lane has here ranks nowhere: the real value in every lane.
             // Lane operations through `M` in this loop: as lane loops, the loop was vectorised
             // across the rovers (gathers and scatters) for AVX-512.
-            for (i, &inside) in masks.iter().enumerate() {
-                if inside == 0 {
-                    untouched[i] = M::max(base, untouched[i]);
-                    continue;
-                }
+            for &i in unseen {
+                untouched[i as usize] = M::max(base, untouched[i as usize]);
+            }
+            for &i in seen {
+                let i = i as usize;
                 let mut values = [ZERO; V];
                 let mut ranked = [0u32; LANES];
                 for r in 0..NEED.min(most) {
