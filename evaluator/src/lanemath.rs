@@ -1103,12 +1103,20 @@ mod tests {
     /// against `f64`, over squared distances from far below `d_min^2` (1e-4) to about 5e4.
     fn over_distance_error<M: LaneMath>() -> f64 {
         let (d_min, mut worst) = (1.0f32, 0.0f64);
-        for start in (0..200_000).step_by(LANES) {
-            let d2: Lanes = std::array::from_fn(|l| 1e-4 * 1.0001f32.powi(start + l as i32));
+        let mut d2 = ZERO;
+        let mut next = 1e-4f64;
+        for _ in 0..200_000 / LANES {
+            // (Filled in a loop of its own: with `from_fn` and `powi` here, the loop
+            // vectoriser of rustc 1.95 / LLVM 22 crashed on this function at opt-level 2.)
+            for x in d2.iter_mut() {
+                *x = next as f32;
+                next *= 1.0001;
+            }
             for value in [1.0f32, 0.37, 3.5] {
-                for (d2, got) in d2.iter().zip(M::over_distance(M::value_form(value), d2, d_min)) {
-                    let want = value as f64 / (*d2 as f64).sqrt().max(d_min as f64);
-                    worst = worst.max((got as f64 - want).abs() / want);
+                let got = M::over_distance(M::value_form(value), d2, d_min);
+                for l in 0..LANES {
+                    let want = value as f64 / (d2[l] as f64).sqrt().max(d_min as f64);
+                    worst = worst.max((got[l] as f64 - want).abs() / want);
                 }
             }
         }
