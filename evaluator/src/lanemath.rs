@@ -641,12 +641,8 @@ impl LaneMath for Avx512Fast {
 
     #[inline(always)]
     fn sigmoid(v: Lanes) -> Lanes {
-        use std::arch::x86_64::*;
-        // SAFETY: as above.
-        unsafe {
-            let t = _mm512_mul_ps(avx512::load(v), _mm512_set1_ps(-std::f32::consts::LOG2_E));
-            avx512::store(avx512::logistic2(t))
-        }
+        // `0 + v k` is the product `v k`.
+        Self::logistic2(Self::mul_add(ZERO, v, [-std::f32::consts::LOG2_E; LANES]))
     }
 
     const SCALED_WEIGHTS: bool = true;
@@ -899,15 +895,8 @@ impl LaneMath for Avx2Fast {
 
     #[inline(always)]
     fn sigmoid(v: Lanes) -> Lanes {
-        use std::arch::x86_64::*;
-        // SAFETY: as above.
-        unsafe {
-            let mut v = avx2::load(v);
-            for h in &mut v {
-                *h = avx2::logistic2(_mm256_mul_ps(*h, _mm256_set1_ps(-std::f32::consts::LOG2_E)));
-            }
-            avx2::store(v)
-        }
+        // `0 + v k` is the product `v k`.
+        Self::logistic2(Self::mul_add(ZERO, v, [-std::f32::consts::LOG2_E; LANES]))
     }
 
     const SCALED_WEIGHTS: bool = true;
@@ -976,9 +965,46 @@ impl LaneMath for Avx2Fast {
     }
 }
 
+/// A cheap deterministic stream of uniform numbers in `[0, 1)` (xorshift) for tests.
+#[cfg(test)]
+pub(crate) fn uniform(seed: u64) -> impl FnMut() -> f32 {
+    let mut state = seed;
+    move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
 #[cfg(all(test, target_arch = "x86_64"))]
 mod tests {
     use super::*;
+
+    /// Runs `$generic::<Avx2Fast>` and `$generic::<Avx512Fast>` (returning `$ret`), each
+    /// compiled with its features (so its body inlines with them), where the CPU has them,
+    /// and hands each result to `$check(name, result)`.
+    macro_rules! fast_variants {
+        ($generic:ident -> $ret:ty, $check:expr) => {{
+            #[target_feature(enable = "avx2,fma")]
+            fn avx2() -> $ret {
+                $generic::<Avx2Fast>()
+            }
+            #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+            fn avx512() -> $ret {
+                $generic::<Avx512Fast>()
+            }
+            let check = $check;
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: AVX2 and FMA checked just above.
+                check("avx2", unsafe { avx2() });
+            }
+            if crate::kernel::has_avx512() {
+                // SAFETY: the CPU has AVX-512F/VL/DQ, AVX2 and FMA (checked just above).
+                check("avx512", unsafe { avx512() });
+            }
+        }};
+    }
 
     fn check_transpose(transpose: impl Fn(&[f32], usize, &mut [Lanes], &[u32])) {
         for row_len in [1usize, 7, 8, 15, 16, 17, 40, 101, 1212] {
@@ -1070,16 +1096,6 @@ mod tests {
         (absolute, relative)
     }
 
-    #[target_feature(enable = "avx2,fma")]
-    fn sigmoid_error_avx2() -> (f64, f64) {
-        sigmoid_error::<Avx2Fast>()
-    }
-
-    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-    fn sigmoid_error_avx512() -> (f64, f64) {
-        sigmoid_error::<Avx512Fast>()
-    }
-
     #[test]
     #[allow(clippy::print_stderr)] // the measured errors, for `--nocapture`
     fn fast_sigmoids_are_within_a_few_ulps() {
@@ -1089,14 +1105,7 @@ mod tests {
         };
         // The exact one, for scale: its own `exp` and correctly rounded operations.
         check("exact", sigmoid_error::<Exact>());
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: AVX2 and FMA checked just above.
-            check("avx2", unsafe { sigmoid_error_avx2() });
-        }
-        if crate::kernel::has_avx512() {
-            // SAFETY: the CPU has AVX-512F/VL/DQ, AVX2 and FMA (checked just above).
-            check("avx512", unsafe { sigmoid_error_avx512() });
-        }
+        fast_variants!(sigmoid_error -> (f64, f64), check);
     }
 
     /// The largest relative error of `M::over_distance` (with the value in `M::value_form`)
@@ -1123,16 +1132,6 @@ mod tests {
         worst
     }
 
-    #[target_feature(enable = "avx2,fma")]
-    fn over_distance_error_avx2() -> f64 {
-        over_distance_error::<Avx2Fast>()
-    }
-
-    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-    fn over_distance_error_avx512() -> f64 {
-        over_distance_error::<Avx512Fast>()
-    }
-
     #[test]
     #[allow(clippy::print_stderr)] // the measured errors, for `--nocapture`
     fn fast_inverse_distances_are_within_a_few_ulps() {
@@ -1141,27 +1140,14 @@ mod tests {
             assert!(relative < 5e-7, "{name} value / distance: relative error {relative:e}");
         };
         check("exact", over_distance_error::<Exact>());
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: AVX2 and FMA checked just above.
-            check("avx2", unsafe { over_distance_error_avx2() });
-        }
-        if crate::kernel::has_avx512() {
-            // SAFETY: the CPU has AVX-512F/VL/DQ, AVX2 and FMA (checked just above).
-            check("avx512", unsafe { over_distance_error_avx512() });
-        }
+        fast_variants!(over_distance_error -> f64, check);
     }
 
     /// `M`'s quadrant sums of `objects` (`(u, v, value)` per lane) against the exact ones:
     /// the same bits, but for objects on the two rays where the fast quadrants differ, which
     /// must land where [`Avx512Fast`] says.
     fn check_fast_quadrants<M: LaneMath>() {
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut next = uniform(0x9e37_79b9_7f4a_7c15);
         // A coordinate: often exactly zero (of either sign), else anything in [-2, 2).
         let coordinate = |r: f32| match (r * 8.0) as u32 {
             0 => 0.0,
@@ -1217,26 +1203,9 @@ mod tests {
         assert!(on > 1000 && off > 100_000, "both kinds of objects: {on} on the rays, {off} off them");
     }
 
-    #[target_feature(enable = "avx2,fma")]
-    fn check_fast_quadrants_avx2() {
-        check_fast_quadrants::<Avx2Fast>();
-    }
-
-    #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-    fn check_fast_quadrants_avx512() {
-        check_fast_quadrants::<Avx512Fast>();
-    }
-
     #[test]
     fn fast_quadrants_are_the_exact_ones_off_two_rays() {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: AVX2 and FMA checked just above.
-            unsafe { check_fast_quadrants_avx2() };
-        }
-        if crate::kernel::has_avx512() {
-            // SAFETY: the CPU has AVX-512F/VL/DQ, AVX2 and FMA (checked just above).
-            unsafe { check_fast_quadrants_avx512() };
-        }
+        fast_variants!(check_fast_quadrants -> (), |_: &str, ()| ());
     }
 
     #[test]

@@ -457,13 +457,7 @@ mod tests {
     /// side of boxes, including ones at the radius's edge.
     #[test]
     fn far_from_all_never_skips_an_observer() {
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut next = crate::lanemath::uniform(0x2545_f491_4f6c_dd1d);
         let (mut far, mut near) = (0, 0);
         for _ in 0..20_000 {
             let radius = 0.5 + 4.0 * next();
