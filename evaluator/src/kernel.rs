@@ -459,48 +459,43 @@ fn policy<M: LaneMath>(w: &[Lanes], inputs: &[Lanes; N_INPUTS], h: &mut [Lanes])
     let (b1, rest) = rest.split_at(hidden);
     let (w2, b2) = rest.split_at(N_OUTPUTS * hidden);
     let (w2a, w2b) = w2.split_at(hidden);
-    if M::SCALED_WEIGHTS {
-        // Weights scaled by `-log2 e`: the sums start at the bias and are the `t` of
-        // `1 / (1 + 2^t)` (other roundings than the scalar rollout's: a fast variant).
-        // (The first input's terms start the sums: a copy of the biases into `h` was a call
-        // to `memcpy`.)
-        let mut w1 = w1.chunks_exact(hidden);
-        for ((acc, &w), &b) in h.iter_mut().zip(w1.next().unwrap_or_default()).zip(b1) {
-            *acc = M::mul_add(b, w, inputs[0]);
-        }
-        for (&x, w1i) in inputs[1..].iter().zip(w1) {
-            for (acc, &w) in h.iter_mut().zip(w1i) {
-                *acc = M::mul_add(*acc, w, x);
-            }
-        }
-        for acc in h.iter_mut() {
-            *acc = M::logistic2(*acc);
-        }
-        let (mut a, mut b) = (b2[0], b2[1]);
-        for ((&wa, &wb), &hk) in w2a.iter().zip(w2b).zip(h.iter()) {
-            a = M::mul_add(a, wa, hk);
-            b = M::mul_add(b, wb, hk);
-        }
-        return [M::logistic2(a), M::logistic2(b)];
-    }
     // Inputs outer, units inner: the units' sums are independent chains the CPU overlaps
-    // (unit after unit, each term waited on the one before). Each sum still adds its terms
-    // in input order from zero, so the bits are the scalar rollout's.
-    h.fill(ZERO);
-    for (&x, w1i) in inputs.iter().zip(w1.chunks_exact(hidden)) {
+    // (unit after unit, each term waited on the one before). Each sum adds its terms in input
+    // order from where `sum_start` says, so the exact variants give the scalar rollout's
+    // bits. The first input's terms start the sums (a copy of the starts into `h` was a call
+    // to `memcpy`).
+    let mut w1 = w1.chunks_exact(hidden);
+    for ((acc, &w), &b) in h.iter_mut().zip(w1.next().unwrap_or_default()).zip(b1) {
+        *acc = M::mul_add(sum_start::<M>(b), w, inputs[0]);
+    }
+    for (&x, w1i) in inputs[1..].iter().zip(w1) {
         for (acc, &w) in h.iter_mut().zip(w1i) {
             *acc = M::mul_add(*acc, w, x);
         }
     }
-    for (acc, &b1k) in h.iter_mut().zip(b1) {
-        *acc = M::sigmoid(M::add(*acc, b1k));
+    for (acc, &b) in h.iter_mut().zip(b1) {
+        *acc = activate::<M>(*acc, b);
     }
-    let (mut a, mut b) = (ZERO, ZERO);
+    let (mut a, mut b) = (sum_start::<M>(b2[0]), sum_start::<M>(b2[1]));
     for ((&wa, &wb), &hk) in w2a.iter().zip(w2b).zip(h.iter()) {
         a = M::mul_add(a, wa, hk);
         b = M::mul_add(b, wb, hk);
     }
-    [M::sigmoid(M::add(a, b2[0])), M::sigmoid(M::add(b, b2[1]))]
+    [activate::<M>(a, b2[0]), activate::<M>(b, b2[1])]
+}
+
+/// Where a unit's sum starts: at its bias with scaled weights ([`LaneMath::SCALED_WEIGHTS`]),
+/// at zero otherwise (the bias is then added after the terms, as the scalar rollout adds it).
+#[inline(always)]
+fn sum_start<M: LaneMath>(bias: Lanes) -> Lanes {
+    if M::SCALED_WEIGHTS { bias } else { ZERO }
+}
+
+/// A unit's output from its sum (see [`sum_start`]): `1 / (1 + 2^sum)` with scaled weights,
+/// the sigmoid of `sum + bias` otherwise.
+#[inline(always)]
+fn activate<M: LaneMath>(sum: Lanes, bias: Lanes) -> Lanes {
+    if M::SCALED_WEIGHTS { M::logistic2(sum) } else { M::sigmoid(M::add(sum, bias)) }
 }
 
 #[inline(always)]

@@ -981,18 +981,19 @@ pub(crate) fn uniform(seed: u64) -> impl FnMut() -> f32 {
 mod tests {
     use super::*;
 
-    /// Runs `$generic::<Avx2Fast>` and `$generic::<Avx512Fast>` (returning `$ret`), each
+    /// Runs `$generic::<Avx2Fast>` and `$generic::<Avx512Fast>` (with the further generic
+    /// arguments in `[..]`, if any; returning `$ret`), each
     /// compiled with its features (so its body inlines with them), where the CPU has them,
     /// and hands each result to `$check(name, result)`.
     macro_rules! fast_variants {
-        ($generic:ident -> $ret:ty, $check:expr) => {{
+        ($generic:ident $([$($extra:expr),*])? -> $ret:ty, $check:expr) => {{
             #[target_feature(enable = "avx2,fma")]
             fn avx2() -> $ret {
-                $generic::<Avx2Fast>()
+                $generic::<Avx2Fast $($(, { $extra })*)?>()
             }
             #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
             fn avx512() -> $ret {
-                $generic::<Avx512Fast>()
+                $generic::<Avx512Fast $($(, { $extra })*)?>()
             }
             let check = $check;
             if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
@@ -1077,19 +1078,24 @@ mod tests {
         }
     }
 
-    /// The largest absolute error of `M::sigmoid` against `f64` on `x` in `[-120, 120]`, and
-    /// the largest relative one on `[-16, 120]` (further down, the rounding of `x log2 e`
-    /// alone is a relative `2^-24 |x|`), in steps of 1/16,000, which land on the polynomial's
+    /// The largest absolute error against `f64` of `M::sigmoid` on `x` in `[-120, 120]`
+    /// (`LOGISTIC2 = false`), or of `M::logistic2`, what the fast kernels' units call, on
+    /// `t = -x log2 e` rounded to `f32` (`true`); and the largest relative one for
+    /// `x >= -16` (further down, the rounding of `x log2 e` alone is a relative
+    /// `2^-24 |x|` of the sigmoid), in steps of 1/16,000, which land on the polynomial's
     /// interval ends too.
-    fn sigmoid_error<M: LaneMath>() -> (f64, f64) {
+    fn activation_error<M: LaneMath, const LOGISTIC2: bool>() -> (f64, f64) {
         let (mut absolute, mut relative) = (0.0f64, 0.0f64);
         for start in (-1_920_000..1_920_000).step_by(LANES) {
             let x: Lanes = std::array::from_fn(|l| (start + l as i32) as f32 / 16_000.0);
-            for (x, got) in x.iter().zip(M::sigmoid(x)) {
-                let want = 1.0 / (1.0 + (-(*x as f64)).exp());
-                absolute = absolute.max((got as f64 - want).abs());
-                if *x >= -16.0 {
-                    relative = relative.max((got as f64 - want).abs() / want);
+            let t: Lanes = x.map(|x| (x as f64 * -std::f64::consts::LOG2_E) as f32);
+            let got = if LOGISTIC2 { M::logistic2(t) } else { M::sigmoid(x) };
+            for l in 0..LANES {
+                let want =
+                    if LOGISTIC2 { 1.0 / (1.0 + (t[l] as f64).exp2()) } else { 1.0 / (1.0 + (-(x[l] as f64)).exp()) };
+                absolute = absolute.max((got[l] as f64 - want).abs());
+                if x[l] >= -16.0 {
+                    relative = relative.max((got[l] as f64 - want).abs() / want);
                 }
             }
         }
@@ -1099,13 +1105,20 @@ mod tests {
     #[test]
     #[allow(clippy::print_stderr)] // the measured errors, for `--nocapture`
     fn fast_sigmoids_are_within_a_few_ulps() {
-        let check = |name: &str, (absolute, relative): (f64, f64)| {
-            eprintln!("{name} sigmoid: absolute error {absolute:e}, relative {relative:e}");
-            assert!(absolute < 2.5e-7 && relative < 1.2e-6, "{name} sigmoid: errors {absolute:e}, {relative:e}");
+        let check = |what: &'static str, bound: f64| {
+            move |name: &str, (absolute, relative): (f64, f64)| {
+                eprintln!("{name} {what}: absolute error {absolute:e}, relative {relative:e}");
+                assert!(absolute < 2.5e-7 && relative < bound, "{name} {what}: errors {absolute:e}, {relative:e}");
+            }
         };
-        // The exact one, for scale: its own `exp` and correctly rounded operations.
-        check("exact", sigmoid_error::<Exact>());
-        fast_variants!(sigmoid_error -> (f64, f64), check);
+        // The exact ones, for scale: their own `exp` and correctly rounded operations.
+        let sigmoid = check("sigmoid", 1.2e-6);
+        sigmoid("exact", activation_error::<Exact, false>());
+        fast_variants!(activation_error[false] -> (f64, f64), sigmoid);
+        // `1 / (1 + 2^t)` alone, without the rounding of `x log2 e`, is tighter.
+        let logistic2 = check("1 / (1 + 2^t)", 7e-7);
+        logistic2("exact", activation_error::<Exact, true>());
+        fast_variants!(activation_error[true] -> (f64, f64), logistic2);
     }
 
     /// The largest relative error of `M::over_distance` (with the value in `M::value_form`)
