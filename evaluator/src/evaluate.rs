@@ -51,8 +51,8 @@ pub fn first_non_finite(values: &[f32]) -> Option<usize> {
     first_non_finite_in_blocks(values)
 }
 
-/// [`first_non_finite`] compiled for AVX2: eight lanes a step instead of SSE2's four (a batch
-/// is scanned once in the learner and once in the evaluator).
+/// [`first_non_finite`] compiled for AVX2: eight lanes a step instead of SSE2's four (every
+/// batch is scanned once, in-process or by the evaluator process that takes it).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn first_non_finite_avx2(values: &[f32]) -> Option<usize> {
@@ -91,6 +91,15 @@ pub enum BatchError {
     /// `out` does not have one slot per agent.
     #[error("out: {len} slots for {agents} agents")]
     OutputSize { len: usize, agents: usize },
+}
+
+impl BatchError {
+    /// [`BatchError::NonFinite`] of number `k` of a team-major weight block of `domain`.
+    pub fn non_finite(k: usize, domain: &Domain) -> BatchError {
+        let nw = domain.n_weights();
+        let per_team = domain.n_rovers() * nw;
+        BatchError::NonFinite { team: k / per_team, rover: (k % per_team) / nw, weight: k % nw }
+    }
 }
 
 /// Evaluates teams in one world. Cheap to clone: one per thread or process.
@@ -171,8 +180,7 @@ impl Evaluator {
             return Err(BatchError::OutputSize { len: out_len, agents: teams * n });
         }
         if let Some(k) = first_non_finite(batch.weights) {
-            let nw = self.domain.n_weights();
-            return Err(BatchError::NonFinite { team: k / per_team, rover: (k % per_team) / nw, weight: k % nw });
+            return Err(BatchError::non_finite(k, &self.domain));
         }
         Ok(Checked { batch: *batch, teams, out_len })
     }

@@ -427,4 +427,14 @@ fn batches_split_into_several_samples_equal_in_process_on_both_write_paths() {
     let mut unfailed = vec![AgentOutcome::default(); teams * domain.n_rovers()];
     session.evaluate(&weights, &vec![false; domain.n_rovers()], RewardKind::Dpp, &mut unfailed).unwrap();
     assert_ne!(unfailed, copied);
+    // A weight that is not finite, in the second part: the evaluator rejects its sample and
+    // the error names the number as in-process evaluation names it; the session goes on.
+    let mut bad = weights.clone();
+    bad[57 * team_len + 4 * domain.n_weights() + 9] = f32::INFINITY;
+    let err = session.evaluate(&bad, &failed, RewardKind::Dpp, &mut copied).unwrap_err().to_string();
+    assert_eq!(err, "weights: team 57, rover 4, weight 9 is not finite");
+    let local_err = local_backend.open(&domain, 9).unwrap().evaluate(&bad, &failed, RewardKind::Dpp, &mut local);
+    assert_eq!(local_err.unwrap_err().to_string(), err);
+    session.evaluate(&weights, &failed, RewardKind::Dpp, &mut copied).unwrap();
+    assert_eq!(copied, filled);
 }
