@@ -151,6 +151,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
     let mut last_hello = Instant::now();
     let mut worked = false;
     let mut failed: Vec<bool> = Vec::new();
+    let mut held = std::collections::VecDeque::new();
     'serve: loop {
         if node.wait(Duration::ZERO).is_err() {
             break;
@@ -170,11 +171,20 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         let _ = wake.try_wait(|_| {});
         worked = false;
         drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
-        while let Ok(Some(sample)) = batches.receive() {
-            let h = *sample.user_header();
-            if h.target != me && h.target != 0 {
-                continue;
+        loop {
+            // Every sample waiting, from every publisher: others' dropped at once, ours held
+            // (up to the borrow limit per publisher), then the oldest evaluated. A subscriber
+            // takes from its first publisher while that one has samples: evaluating each as
+            // it came, a later publisher's queue could fill behind it with samples for the
+            // other evaluators, and block their sender.
+            while let Ok(Some(sample)) = batches.receive() {
+                let h = sample.user_header();
+                if h.target == me || h.target == 0 {
+                    held.push_back(sample);
+                }
             }
+            let Some(sample) = held.pop_front() else { break };
+            let h = *sample.user_header();
             if h.magic == MAGIC && h.reward_kind == SHUTDOWN {
                 break 'serve;
             }

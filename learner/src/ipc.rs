@@ -117,7 +117,12 @@ struct State {
 struct Shared {
     node: Node<Ipc>,
     _links: Links,
-    batches: Publisher<Ipc, [f32], BatchHeader>,
+    /// One batch publisher per core evaluators are pinned to (`batch_cores`, in order; the
+    /// first also for unpinned and hand-started evaluators). A publisher's samples come back
+    /// to it once read and it loans the last one returned first, so a core's evaluator reads
+    /// samples whose lines were last in that core's cache (see `submit`).
+    batches: Vec<Publisher<Ipc, [f32], BatchHeader>>,
+    batch_cores: Vec<usize>,
     worlds: Publisher<Ipc, [u8], WorldHeader>,
     wake: Notifier<Ipc>,
     /// The results, drained by whichever thread wakes first: a session's thread for its own
@@ -292,7 +297,15 @@ impl ProcessPool {
         let names =
             ServiceNames::new(&options.service.clone().unwrap_or_else(fresh_service_name)).map_err(|e| anyhow!(e))?;
         clean_stale_files();
-        let need = options.sizing.total_bytes();
+        let cores = core_ids();
+        let spawn_cores: Vec<Option<usize>> = (0..options.processes)
+            .map(|k| options.pin.then(|| cores.get(k % cores.len().max(1)).copied()).flatten())
+            .collect();
+        let mut batch_cores: Vec<usize> = spawn_cores.iter().flatten().copied().collect();
+        batch_cores.sort_unstable();
+        batch_cores.dedup();
+        let publishers = batch_cores.len().max(1);
+        let need = options.sizing.total_bytes() + (publishers as u64 - 1) * options.sizing.batch_segment_bytes();
         if let Some(free) = shm_free_bytes()
             && free < need
         {
@@ -308,13 +321,17 @@ impl ProcessPool {
         let config = names.config().map_err(|e| anyhow!(e))?;
         let node = NodeBuilder::new().config(&config).create::<Ipc>().map_err(|e| anyhow!("iceoryx2 node: {e:?}"))?;
         let links = Links::open(&node, &names, &options.sizing).map_err(|e| anyhow!(e))?;
-        let batches = links
-            .batches
-            .publisher_builder()
-            .initial_max_slice_len(options.sizing.max_batch_floats)
-            .max_loaned_samples(options.sizing.queue)
-            .create()
-            .map_err(|e| anyhow!("batch publisher: {e:?}"))?;
+        let batches = (0..publishers)
+            .map(|_| {
+                links
+                    .batches
+                    .publisher_builder()
+                    .initial_max_slice_len(options.sizing.max_batch_floats)
+                    .max_loaned_samples(options.sizing.queue)
+                    .create()
+                    .map_err(|e| anyhow!("batch publisher: {e:?}"))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
         let worlds = links
             .worlds
             .publisher_builder()
@@ -328,16 +345,15 @@ impl ProcessPool {
         let results: Subscriber<Ipc, [AgentOutcome], ResultHeader> =
             links.results.subscriber_builder().create().map_err(|e| anyhow!("result subscriber: {e:?}"))?;
         let listener = links.result_ready.listener_builder().create().map_err(|e| anyhow!("listener: {e:?}"))?;
-        let cores = core_ids();
         let mut children = Vec::new();
-        for k in 0..options.processes {
-            let core = options.pin.then(|| cores.get(k % cores.len().max(1)).copied()).flatten();
+        for core in spawn_cores {
             children.push((spawn(&options, &names, core)?, core));
         }
         let shared = Arc::new(Shared {
             node,
             _links: links,
             batches,
+            batch_cores,
             worlds,
             wake,
             results: Mutex::new(results),
@@ -407,7 +423,8 @@ impl Drop for ProcessPool {
         self.shared.lock().shutting_down = true;
         self.shared.changed.notify_all();
         // Tell every evaluator to leave, then make sure the ones we spawned did.
-        if let Ok(mut sample) = self.shared.batches.loan_slice_uninit(0) {
+        // Every evaluator subscribes to every publisher: the first one tells them all.
+        if let Ok(mut sample) = self.shared.batches[0].loan_slice_uninit(0) {
             *sample.user_header_mut() =
                 BatchHeader { magic: MAGIC, version: VERSION, reward_kind: SHUTDOWN, ..Default::default() };
             let _ = sample.write_from_fn(|_| 0.0).send();
@@ -637,7 +654,7 @@ impl PoolSession {
         teams: usize,
     ) -> anyhow::Result<u64> {
         let shared = &self.shared;
-        let target = {
+        let (target, publisher) = {
             let deadline = Instant::now() + shared.options.attach_timeout;
             let mut state = shared.lock();
             loop {
@@ -647,17 +664,21 @@ impl PoolSession {
                 if state.shutting_down {
                     bail!("the evaluator pool is shutting down");
                 }
-                // The least loaded; of those, the one pinned to the core this thread runs on:
-                // the sample is then written and read in one core's cache. (A standard batch,
-                // 145 KB, here: written in 4.5 us and read in 2.0 us on one core; written in
-                // 10.4 us over lines the other core read last, and read there in 9.2 us.)
+                // The least loaded; of those, the one pinned to the core this thread runs on,
+                // and the sample from that core's publisher: it is then written and read in
+                // one core's cache. (A standard batch, 145 KB, here: written in 4.5 us and
+                // read in 2.0 us on one core; written in 10.4 us over lines the other core
+                // read last, and read there in 9.2 us.)
+                let core_of = |pid: u32| state.children.iter().find(|(c, _)| c.id() == pid).and_then(|(_, core)| *core);
                 let here = current_cpu();
-                let local =
-                    |pid: u32| here.is_some() && state.children.iter().any(|(c, core)| c.id() == pid && *core == here);
-                let least =
-                    state.evaluators.iter().min_by_key(|&(&pid, &load)| (load, !local(pid), pid)).map(|(pid, _)| *pid);
+                let least = state
+                    .evaluators
+                    .iter()
+                    .min_by_key(|&(&pid, &load)| (load, here.is_none() || core_of(pid) != here, pid))
+                    .map(|(pid, _)| *pid);
                 if let (Some(pid), true) = (least, state.in_flight + 1 < shared.options.sizing.queue) {
-                    break pid;
+                    let publisher = core_of(pid).and_then(|core| shared.batch_cores.iter().position(|&c| c == core));
+                    break (pid, publisher.unwrap_or(0));
                 }
                 if Instant::now() >= deadline {
                     bail!(
@@ -680,8 +701,9 @@ impl PoolSession {
         }
         let n = self.domain.n_rovers();
         let team_len = n * self.domain.n_weights();
-        let mut sample =
-            shared.batches.loan_slice_uninit(teams * team_len + n).map_err(|e| anyhow!("loan batch sample: {e:?}"))?;
+        let mut sample = shared.batches[publisher]
+            .loan_slice_uninit(teams * team_len + n)
+            .map_err(|e| anyhow!("loan batch sample: {e:?}"))?;
         *sample.user_header_mut() = BatchHeader {
             magic: MAGIC,
             version: VERSION,

@@ -195,7 +195,9 @@ impl Sizing {
         slots as u64 * (self.max_batch_floats as u64 * 4 + 256)
     }
 
-    /// Bytes all services of a run need at most, roughly.
+    /// Bytes all services of a run need at most, roughly, with one batch publisher (the
+    /// learner has one per core it pins evaluators to: add a [`Sizing::batch_segment_bytes`]
+    /// for each more).
     pub fn total_bytes(&self) -> u64 {
         let result = (self.queue * 2 + 4) as u64
             * (self.max_result_outcomes as u64 * std::mem::size_of::<AgentOutcome>() as u64 + 256);
@@ -250,7 +252,9 @@ impl Links {
             .service_builder(&name("batches")?)
             .publish_subscribe::<[f32]>()
             .user_header::<BatchHeader>()
-            .max_publishers(4)
+            // The learner's, one per core evaluators are pinned to, and two more (a raw
+            // publisher of the tests).
+            .max_publishers(sizing.max_evaluators + 2)
             .max_subscribers(ports)
             .max_nodes(ports + 4)
             .subscriber_max_buffer_size(sizing.queue)
