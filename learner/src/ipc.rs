@@ -664,17 +664,22 @@ impl PoolSession {
                 if state.shutting_down {
                     bail!("the evaluator pool is shutting down");
                 }
-                // The least loaded; of those, the one pinned to the core this thread runs on,
-                // and the sample from that core's publisher: it is then written and read in
-                // one core's cache. (A standard batch, 145 KB, here: written in 4.5 us and
-                // read in 2.0 us on one core; written in 10.4 us over lines the other core
-                // read last, and read there in 9.2 us.)
+                // The least loaded, counting the one pinned to the core this thread runs on
+                // one batch lighter (and preferred among equals), with the sample from the
+                // target's core's publisher: a batch is then mostly written and read in one
+                // core's cache. (A standard batch, 145 KB, here: written in 4.5 us and read in
+                // 2.0 us on one core; written in 10.4 us over lines the other core read last,
+                // and read there in 9.2 us. The one batch of slack took the end-to-end bench's
+                // 2-over-1 from 1.60-1.77 to 1.80-1.89 in three pairs of runs.)
                 let core_of = |pid: u32| state.children.iter().find(|(c, _)| c.id() == pid).and_then(|(_, core)| *core);
                 let here = current_cpu();
                 let least = state
                     .evaluators
                     .iter()
-                    .min_by_key(|&(&pid, &load)| (load, here.is_none() || core_of(pid) != here, pid))
+                    .min_by_key(|&(&pid, &load)| {
+                        let local = here.is_some() && core_of(pid) == here;
+                        (if local { load.saturating_sub(1) } else { load }, !local, pid)
+                    })
                     .map(|(pid, _)| *pid);
                 if let (Some(pid), true) = (least, state.in_flight + 1 < shared.options.sizing.queue) {
                     let publisher = core_of(pid).and_then(|core| shared.batch_cores.iter().position(|&c| c == core));
