@@ -124,7 +124,9 @@ fn same_seed_same_curves_in_process_and_with_one_and_two_evaluator_processes() {
 fn an_evaluator_killed_mid_run_loses_nothing() {
     let _starts = starts();
     let dir = temp("kill-evaluator");
-    let exp = experiment(&dir, 400, 4);
+    // Long enough that the kill lands mid-run in any build (400 generations took 0.4 s in a
+    // release build, all of it before the kill).
+    let exp = experiment(&dir, 1500, 4);
     let exp = exp.to_str().unwrap();
     let quiet = dir.join("quiet");
     run_ok(&["run", exp, "--out", quiet.to_str().unwrap(), "--no-plots", "--in-process"]);
@@ -136,13 +138,13 @@ fn an_evaluator_killed_mid_run_loses_nothing() {
         .unwrap();
     let learner = child.id();
     wait_for("two evaluators", Duration::from_secs(20), || evaluator_children(learner).len() == 2);
-    std::thread::sleep(Duration::from_millis(600));
+    std::thread::sleep(Duration::from_millis(300));
     // Spawned below the learner's priority (see `SPAWNED_NICE`), the learner's own unchanged.
     for pid in evaluator_children(learner) {
         assert_eq!(nice_of(pid), i32::from(stepstone_evaluator::server::SPAWNED_NICE), "evaluator {pid}");
     }
     assert_eq!(nice_of(learner), nice_of(std::process::id()));
-    let victim = evaluator_children(learner)[0];
+    let victim = *evaluator_children(learner).first().expect("the run ended before the kill: make it longer");
     // SAFETY: sending a signal to a process id has no memory-safety preconditions.
     unsafe { libc::kill(victim as i32, libc::SIGKILL) };
     let killed_at = Instant::now();
