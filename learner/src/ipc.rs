@@ -1,11 +1,13 @@
 //! Evaluation in evaluator processes over iceoryx2 shared memory: the multi-process
 //! [`Backend`].
 //!
-//! Trial threads loan batch samples from one thread-safe publisher and copy their team block
-//! into shared memory, name a target evaluator (the least loaded, and of those the one pinned
-//! to the thread's core), and wait on their session's own event service, which evaluators
-//! notify after each of that session's outcomes: the woken thread takes the results waiting
-//! itself (`drain`), with no hand-over through another thread. A dispatcher thread blocks on the `result-ready` event (hellos, byes, rejections),
+//! Trial threads loan batch samples and copy their team block into shared memory, name a
+//! target evaluator (the least loaded, the one pinned to the thread's core counted one batch
+//! lighter), take the sample from the publisher of the target's core (one per pinned core,
+//! so a core's samples stay in its cache), and wait on their session's own event service,
+//! which evaluators notify after each of that session's outcomes: the woken thread takes the
+//! results waiting itself (`drain`), with no hand-over through another thread. A dispatcher
+//! thread blocks on the `result-ready` event (hellos, byes, rejections),
 //! takes whatever results nobody took, and every 100 ms checks that the evaluators are alive;
 //! a trial thread sees a lost batch within its 20 ms wait. The batches of an evaluator
 //! that died are marked lost and their trials send them again to another evaluator (or to
