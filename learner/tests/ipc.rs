@@ -223,10 +223,72 @@ impl Drop for CleanFiles {
     }
 }
 
+/// A hand-started evaluator on service `service`, with the test as its learner.
 struct RawLearner {
+    results: iceoryx2::port::subscriber::Subscriber<Ipc, [AgentOutcome], ResultHeader>,
     _node: Node<Ipc>,
     links: Links,
     evaluator: Child,
+}
+
+impl RawLearner {
+    /// Opens the services, starts the evaluator and waits for its hello.
+    fn start(service: &str) -> RawLearner {
+        let names = ServiceNames::new(service).unwrap();
+        let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
+        let links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
+        let results = links.results.subscriber_builder().create().unwrap();
+        let evaluator = Command::new(evaluator_exe())
+            .args(["--service", service, "--parent", &std::process::id().to_string()])
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let raw = RawLearner { results, _node: node, links, evaluator };
+        let pid = raw.evaluator.id();
+        let mut hello = false;
+        let start = Instant::now();
+        while !hello && start.elapsed() < Duration::from_secs(10) {
+            while let Ok(Some(s)) = raw.results.receive() {
+                hello |= s.user_header().kind == ResultKind::Hello as u32 && s.user_header().evaluator == pid;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert!(hello, "no hello from the evaluator");
+        raw
+    }
+
+    /// Publishes `domain`'s world `world_id` (seed 5) from a publisher of its own, returned
+    /// (keep it while the world is needed).
+    fn send_world(&self, domain: &Domain, world_id: u64) -> impl Drop {
+        let worlds = self.links.worlds.publisher_builder().initial_max_slice_len(1 << 16).create().unwrap();
+        let text = domain.to_toml();
+        let world = worlds.loan_slice_uninit(text.len()).unwrap();
+        let mut world = world.write_from_slice(text.as_bytes());
+        *world.user_header_mut() = WorldHeader {
+            magic: MAGIC,
+            version: VERSION,
+            world_id,
+            seed: 5,
+            learner_pid: std::process::id(),
+            reserved: 0,
+        };
+        world.send().unwrap();
+        worlds
+    }
+
+    /// The evaluator's answer to batch `batch_id`.
+    fn answer(&self, batch_id: u64) -> (ResultHeader, Vec<AgentOutcome>) {
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(20) {
+            while let Ok(Some(s)) = self.results.receive() {
+                if s.user_header().batch_id == batch_id && s.user_header().kind != ResultKind::Hello as u32 {
+                    return (*s.user_header(), s.payload().to_vec());
+                }
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        panic!("no answer to batch {batch_id}");
+    }
 }
 
 impl Drop for RawLearner {
@@ -242,43 +304,12 @@ fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
     let _starts = starts();
     let service = format!("raw-{}", std::process::id());
     let _clean = CleanFiles(service.clone());
-    let names = ServiceNames::new(&service).unwrap();
-    let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
-    let links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
-    let evaluator = Command::new(evaluator_exe())
-        .args(["--service", &service, "--parent", &std::process::id().to_string()])
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let raw = RawLearner { _node: node, links, evaluator };
+    let raw = RawLearner::start(&service);
     let batches = raw.links.batches.publisher_builder().initial_max_slice_len(1 << 16).create().unwrap();
-    let worlds = raw.links.worlds.publisher_builder().initial_max_slice_len(1 << 16).create().unwrap();
-    let results = raw.links.results.subscriber_builder().create().unwrap();
     let wake = raw.links.batch_ready.notifier_builder().create().unwrap();
-    // Wait for its hello.
     let pid = raw.evaluator.id();
-    let mut hello = false;
-    let start = Instant::now();
-    while !hello && start.elapsed() < Duration::from_secs(10) {
-        while let Ok(Some(s)) = results.receive() {
-            hello |= s.user_header().kind == ResultKind::Hello as u32 && s.user_header().evaluator == pid;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    assert!(hello, "no hello from the evaluator");
     let domain = Domain::from_toml("coupling = 2\nrovers = [3]\npois = 4\nhidden = 2").unwrap();
-    let text = domain.to_toml();
-    let world = worlds.loan_slice_uninit(text.len()).unwrap();
-    let mut world = world.write_from_slice(text.as_bytes());
-    *world.user_header_mut() = WorldHeader {
-        magic: MAGIC,
-        version: VERSION,
-        world_id: 9,
-        seed: 5,
-        learner_pid: std::process::id(),
-        reserved: 0,
-    };
-    world.send().unwrap();
+    let _world = raw.send_world(&domain, 9);
     let good = BatchHeader {
         magic: MAGIC,
         version: VERSION,
@@ -301,18 +332,6 @@ fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
         sample.send().unwrap();
         wake.notify().unwrap();
     };
-    let answer = |batch_id: u64| -> (ResultHeader, Vec<AgentOutcome>) {
-        let start = Instant::now();
-        while start.elapsed() < Duration::from_secs(10) {
-            while let Ok(Some(s)) = results.receive() {
-                if s.user_header().batch_id == batch_id && s.user_header().kind != ResultKind::Hello as u32 {
-                    return (*s.user_header(), s.payload().to_vec());
-                }
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        panic!("no answer to batch {batch_id}");
-    };
     let cases: Vec<(BatchHeader, Vec<f32>, WireError)> = vec![
         (BatchHeader { magic: 0xDEAD, batch_id: 1, ..good }, vec![0.5; len], WireError::BadMagic),
         (BatchHeader { version: 99, batch_id: 2, ..good }, vec![0.5; len], WireError::BadVersion),
@@ -332,16 +351,83 @@ fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
     ];
     for (header, payload, expected) in cases {
         send(header, payload);
-        let (h, _) = answer(header.batch_id);
+        let (h, _) = raw.answer(header.batch_id);
         assert_eq!(h.kind, ResultKind::Error as u32, "batch {}", header.batch_id);
         assert_eq!(WireError::from_code(h.error), expected, "batch {}", header.batch_id);
     }
     // Still serving: a good batch is evaluated.
     send(BatchHeader { batch_id: 8, ..good }, vec![0.25; len]);
-    let (h, outcomes) = answer(8);
+    let (h, outcomes) = raw.answer(8);
     assert_eq!(h.kind, ResultKind::Outcomes as u32);
     assert_eq!(outcomes.len(), 6);
     assert!(outcomes.iter().all(|o| o.g_calls >= 3));
+}
+
+#[test]
+fn a_busy_evaluator_keeps_taking_the_samples_of_a_later_publisher() {
+    let _starts = starts();
+    let service = format!("sweep-{}", std::process::id());
+    let _clean = CleanFiles(service.clone());
+    let raw = RawLearner::start(&service);
+    // Two publishers: one for the evaluator's own batches (with 48-rover teams each takes
+    // milliseconds), one for batches to another evaluator, which this one drops. Which of the
+    // two a subscriber takes from first is iceoryx2's business: both ways round.
+    let publishers = [1 << 20, 1 << 20]
+        .map(|len| raw.links.batches.publisher_builder().initial_max_slice_len(len).create().unwrap());
+    let wake = raw.links.batch_ready.notifier_builder().create().unwrap();
+    let domain = Domain::from_toml("rovers = [48]\npois = 40\ncoupling = 3").unwrap();
+    let _world = raw.send_world(&domain, 4);
+    let (n, teams) = (domain.n_rovers(), 32);
+    let header = |batch_id: u64, target: u32| BatchHeader {
+        magic: MAGIC,
+        version: VERSION,
+        batch_id,
+        world_id: 4,
+        target,
+        learner_pid: std::process::id(),
+        team_start: 0,
+        team_count: teams as u32,
+        agents_per_team: n as u32,
+        weights_per_agent: domain.n_weights() as u32,
+        reward_kind: 2,
+        reserved: 0,
+    };
+    let weights: Vec<f32> = (0..teams * n * domain.n_weights() + n)
+        .map(|k| if k < teams * n * domain.n_weights() { (k % 17) as f32 / 8.0 - 1.0 } else { 0.0 })
+        .collect();
+    let queue = DEFAULT_SIZING.queue as u64;
+    for (round, (own, other)) in [(0, 1), (1, 0)].into_iter().enumerate() {
+        let (own, other) = (&publishers[own], &publishers[other]);
+        let first = 100 * round as u64;
+        // Fewer of its own batches than a subscriber's queue holds, all waiting.
+        for id in first..first + queue - 1 {
+            let mut sample = own.loan_slice_uninit(weights.len()).unwrap().write_from_slice(&weights);
+            *sample.user_header_mut() = header(id, raw.evaluator.id());
+            sample.send().unwrap();
+            wake.notify().unwrap();
+        }
+        raw.answer(first);
+        // While it works through the rest: more samples for another evaluator than its queue
+        // from the other publisher holds. A send into a full queue waits until the evaluator
+        // takes one; evaluating its own batches one after the other, it took nothing from the
+        // other publisher while the first one it looks at had more of its own.
+        let start = Instant::now();
+        let mut longest = Duration::ZERO;
+        for id in 0..queue + 4 {
+            let mut sample = other.loan_slice_uninit(1).unwrap().write_from_slice(&[0.0]);
+            *sample.user_header_mut() = header(1000 + first + id, u32::MAX);
+            let sent = Instant::now();
+            sample.send().unwrap();
+            longest = longest.max(sent.elapsed());
+            wake.notify().unwrap();
+        }
+        raw.answer(first + queue - 2);
+        let all = start.elapsed();
+        assert!(
+            longest * 3 < all,
+            "round {round}: a send to the other publisher waited {longest:?} of the {all:?} the evaluator took for its own batches"
+        );
+    }
 }
 
 #[test]
