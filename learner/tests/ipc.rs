@@ -11,7 +11,7 @@ use stepstone_shared::wire::{
     BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, ResultHeader, ResultKind, ServiceNames, Sizing, VERSION, WireError,
     WorldHeader,
 };
-use stepstone_shared::{AgentOutcome, Domain};
+use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 fn temp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stepstone-ipc-{name}-{}", std::process::id()));
@@ -223,17 +223,41 @@ impl Drop for CleanFiles {
     }
 }
 
-/// A hand-started evaluator on service `service`, with the test as its learner.
+/// The header of a D++ batch of `teams` teams of `domain` in world `world_id`, for `target`.
+fn batch_header(domain: &Domain, world_id: u64, teams: usize, target: u32, batch_id: u64) -> BatchHeader {
+    BatchHeader {
+        magic: MAGIC,
+        version: VERSION,
+        batch_id,
+        world_id,
+        target,
+        learner_pid: std::process::id(),
+        team_start: 0,
+        team_count: teams as u32,
+        agents_per_team: domain.n_rovers() as u32,
+        weights_per_agent: domain.n_weights() as u32,
+        reward_kind: RewardKind::Dpp.code(),
+        reserved: 0,
+    }
+}
+
+/// A hand-started evaluator on a service of its own, with the test as its learner.
 struct RawLearner {
     results: iceoryx2::port::subscriber::Subscriber<Ipc, [AgentOutcome], ResultHeader>,
     _node: Node<Ipc>,
     links: Links,
     evaluator: Child,
+    /// Last: the files go once everything else is closed and the evaluator is gone.
+    _clean: CleanFiles,
 }
 
 impl RawLearner {
-    /// Opens the services, starts the evaluator and waits for its hello.
-    fn start(service: &str) -> RawLearner {
+    /// Opens the services of a run named after `name` and this process, starts the evaluator
+    /// and waits for its hello.
+    fn start(name: &str) -> RawLearner {
+        let service = format!("{name}-{}", std::process::id());
+        let clean = CleanFiles(service.clone());
+        let service = service.as_str();
         let names = ServiceNames::new(service).unwrap();
         let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
         let links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
@@ -243,7 +267,7 @@ impl RawLearner {
             .stderr(Stdio::piped())
             .spawn()
             .unwrap();
-        let raw = RawLearner { results, _node: node, links, evaluator };
+        let raw = RawLearner { results, _node: node, links, evaluator, _clean: clean };
         let pid = raw.evaluator.id();
         let mut hello = false;
         let start = Instant::now();
@@ -302,28 +326,13 @@ impl Drop for RawLearner {
 #[test]
 fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
     let _starts = starts();
-    let service = format!("raw-{}", std::process::id());
-    let _clean = CleanFiles(service.clone());
-    let raw = RawLearner::start(&service);
+    let raw = RawLearner::start("raw");
     let batches = raw.links.batches.publisher_builder().initial_max_slice_len(1 << 16).create().unwrap();
     let wake = raw.links.batch_ready.notifier_builder().create().unwrap();
     let pid = raw.evaluator.id();
     let domain = Domain::from_toml("coupling = 2\nrovers = [3]\npois = 4\nhidden = 2").unwrap();
     let _world = raw.send_world(&domain, 9);
-    let good = BatchHeader {
-        magic: MAGIC,
-        version: VERSION,
-        batch_id: 0,
-        world_id: 9,
-        target: pid,
-        learner_pid: std::process::id(),
-        team_start: 0,
-        team_count: 2,
-        agents_per_team: 3,
-        weights_per_agent: domain.n_weights() as u32,
-        reward_kind: 2,
-        reserved: 0,
-    };
+    let good = batch_header(&domain, 9, 2, pid, 0);
     let len = 2 * 3 * domain.n_weights() + 3;
     let send = |header: BatchHeader, payload: Vec<f32>| {
         let sample = batches.loan_slice_uninit(payload.len()).unwrap();
@@ -366,35 +375,20 @@ fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
 #[test]
 fn a_busy_evaluator_keeps_taking_the_samples_of_a_later_publisher() {
     let _starts = starts();
-    let service = format!("sweep-{}", std::process::id());
-    let _clean = CleanFiles(service.clone());
-    let raw = RawLearner::start(&service);
+    let raw = RawLearner::start("sweep");
     // Two publishers: one for the evaluator's own batches (with 48-rover teams each takes
     // milliseconds), one for batches to another evaluator, which this one drops. Which of the
     // two a subscriber takes from first is iceoryx2's business: both ways round.
-    let publishers = [1 << 20, 1 << 20]
-        .map(|len| raw.links.batches.publisher_builder().initial_max_slice_len(len).create().unwrap());
+    let publishers: [_; 2] =
+        std::array::from_fn(|_| raw.links.batches.publisher_builder().initial_max_slice_len(1 << 20).create().unwrap());
     let wake = raw.links.batch_ready.notifier_builder().create().unwrap();
     let domain = Domain::from_toml("rovers = [48]\npois = 40\ncoupling = 3").unwrap();
     let _world = raw.send_world(&domain, 4);
     let (n, teams) = (domain.n_rovers(), 32);
-    let header = |batch_id: u64, target: u32| BatchHeader {
-        magic: MAGIC,
-        version: VERSION,
-        batch_id,
-        world_id: 4,
-        target,
-        learner_pid: std::process::id(),
-        team_start: 0,
-        team_count: teams as u32,
-        agents_per_team: n as u32,
-        weights_per_agent: domain.n_weights() as u32,
-        reward_kind: 2,
-        reserved: 0,
-    };
-    let weights: Vec<f32> = (0..teams * n * domain.n_weights() + n)
-        .map(|k| if k < teams * n * domain.n_weights() { (k % 17) as f32 / 8.0 - 1.0 } else { 0.0 })
-        .collect();
+    let header = |batch_id: u64, target: u32| batch_header(&domain, 4, teams, target, batch_id);
+    // The teams' weights, then the rovers' failure flags (none failed).
+    let mut weights: Vec<f32> = (0..teams * n * domain.n_weights()).map(|k| (k % 17) as f32 / 8.0 - 1.0).collect();
+    weights.resize(weights.len() + n, 0.0);
     let queue = DEFAULT_SIZING.queue as u64;
     for (round, (own, other)) in [(0, 1), (1, 0)].into_iter().enumerate() {
         let (own, other) = (&publishers[own], &publishers[other]);
@@ -444,7 +438,6 @@ fn too_little_shared_memory_is_a_clear_error_at_start() {
 fn an_evaluator_started_by_hand_attaches_to_a_running_learner() {
     let _starts = starts();
     use stepstone::eval::{Backend, InProcess};
-    use stepstone_shared::RewardKind;
     let service = format!("hand-{}", std::process::id());
     let mut options = PoolOptions::new(0);
     options.service = Some(service.clone());
@@ -483,7 +476,6 @@ fn batches_split_into_several_samples_equal_in_process_on_both_write_paths() {
     let _starts = starts();
     use stepstone::eval::{Backend, InProcess};
     use stepstone_evaluator::Kernel;
-    use stepstone_shared::RewardKind;
     // Parts of at most 48 teams (sample size), so 100 teams go as 48 + 48 + 4, over two
     // evaluator processes; some rovers failed, so the flags travel too.
     let domain = Domain::from_toml("coupling = 3").unwrap();

@@ -252,8 +252,8 @@ impl Links {
             .service_builder(&name("batches")?)
             .publish_subscribe::<[f32]>()
             .user_header::<BatchHeader>()
-            // The learner's, one per core evaluators are pinned to, and two more (a raw
-            // publisher of the tests).
+            // The learner's, one per core evaluators are pinned to, and two more (the tests'
+            // raw publishers).
             .max_publishers(sizing.max_evaluators + 2)
             .max_subscribers(ports)
             .max_nodes(ports + 4)
