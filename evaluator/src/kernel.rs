@@ -433,15 +433,14 @@ fn sense<M: LaneMath>(s: &LaneRollout, world: &World, j: usize, d_min: f32) -> [
         let (u, v) = M::rotate(rx, ry, cj, sj);
         M::add_quadrant(&mut poi_acc, &u, &v, &M::over_distance(pv, M::norm2(rx, ry), d_min));
     }
+    // The rovers' values are their pairs' (`pair_inv`): only their quadrants are left.
+    let frame = M::frame(xj, yj, cj, sj);
     let pair_row = &s.pair_inv[j * n..(j + 1) * n];
-    for (k, ((xk, yk), inv)) in s.x.iter().zip(&s.y).zip(pair_row).enumerate() {
+    for (k, ((&xk, &yk), inv)) in s.x.iter().zip(&s.y).zip(pair_row).enumerate() {
         if k == j {
             continue;
         }
-        for l in 0..LANES {
-            (rx[l], ry[l]) = (xk[l] - xj[l], yk[l] - yj[l]);
-        }
-        let (u, v) = M::rotate(rx, ry, cj, sj);
+        let (u, v) = M::bearing(&frame, xk, yk);
         M::add_quadrant(&mut rover_acc, &u, &v, inv);
     }
     let [p0, p1, p2, p3] = poi_acc;

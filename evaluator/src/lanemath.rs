@@ -144,6 +144,26 @@ pub trait LaneMath {
         (u, v)
     }
 
+    /// What [`LaneMath::bearing`] needs of a rover at `(x, y)` heading `(cos, sin)`: in the
+    /// exact variants the four themselves.
+    #[inline(always)]
+    fn frame(x: Lanes, y: Lanes, cos: Lanes, sin: Lanes) -> [Lanes; 4] {
+        [x, y, cos, sin]
+    }
+
+    /// `(u, v)` of an object at `(ox, oy)` as the rover of `frame` ([`LaneMath::frame`]) sees
+    /// it: along its heading and to its left, for the quadrant alone. Exact: the difference
+    /// `o - p`, then [`LaneMath::rotate`] (the scalar rollout's operations).
+    #[inline(always)]
+    fn bearing(frame: &[Lanes; 4], ox: Lanes, oy: Lanes) -> (Lanes, Lanes) {
+        let [x, y, cos, sin] = frame;
+        let (mut rx, mut ry) = (ZERO, ZERO);
+        for l in 0..LANES {
+            (rx[l], ry[l]) = (ox[l] - x[l], oy[l] - y[l]);
+        }
+        Self::rotate(rx, ry, *cos, *sin)
+    }
+
     /// `1 / (1 + exp(-v))`.
     #[inline(always)]
     fn sigmoid(mut v: Lanes) -> Lanes {
@@ -623,6 +643,36 @@ impl LaneMath for Avx512Fast {
                 avx512::store(_mm512_fmadd_ps(x, c, _mm512_mul_ps(y, s))),
                 avx512::store(_mm512_fmsub_ps(y, c, _mm512_mul_ps(x, s))),
             )
+        }
+    }
+
+    /// The rover's own position in its frame, `(a, b) = (x cos + y sin, y cos - x sin)`, and
+    /// its heading: [`Avx512Fast::bearing`] then takes four operations instead of six.
+    #[inline(always)]
+    fn frame(x: Lanes, y: Lanes, cos: Lanes, sin: Lanes) -> [Lanes; 4] {
+        let (a, b) = Self::rotate(x, y, cos, sin);
+        [a, b, cos, sin]
+    }
+
+    /// In the rotated frame: `u = ox cos + (oy sin - a)`, `v = oy cos - (ox sin + b)`. The
+    /// subtraction happens at the scale of the coordinates, not of the difference: `u` and `v`
+    /// are within a few units in the last place of the world's size (rather than of the
+    /// distance), which only moves where an object right on a quadrant's edge is counted.
+    /// Only the rovers' sensing takes it: their values come from [`LaneMath::over_distance`]
+    /// of the pair's difference. The POIs' values need the distance, which the rotated frame
+    /// would give with the same absolute error: in a large world, a large relative one.
+    #[inline(always)]
+    fn bearing(frame: &[Lanes; 4], ox: Lanes, oy: Lanes) -> (Lanes, Lanes) {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            // Loads one by one, not `frame.map(..)`: closures lose the target features.
+            let (a, b, c, s) =
+                (avx512::load(frame[0]), avx512::load(frame[1]), avx512::load(frame[2]), avx512::load(frame[3]));
+            let (x, y) = (avx512::load(ox), avx512::load(oy));
+            let u = _mm512_fmadd_ps(x, c, _mm512_fmsub_ps(y, s, a));
+            let v = _mm512_fmsub_ps(y, c, _mm512_fmadd_ps(x, s, b));
+            (avx512::store(u), avx512::store(v))
         }
     }
 
@@ -1154,6 +1204,44 @@ mod tests {
         };
         check("exact", over_distance_error::<Exact>());
         fast_variants!(over_distance_error -> f64, check);
+    }
+
+    /// The largest error of `M::bearing` (from `M::frame`) against `f64`, in units in the
+    /// last place of the world's side, for rovers and objects anywhere in worlds of side 30
+    /// (the default) and 1000, and any heading.
+    fn bearing_error<M: LaneMath>() -> f64 {
+        let mut next = uniform(11);
+        let mut worst = 0.0f64;
+        for side in [30.0f32, 1000.0] {
+            let ulp = (f32::from_bits(side.to_bits() + 1) - side) as f64;
+            for _ in 0..40_000 / LANES {
+                let (mut x, mut y, mut cos, mut sin, mut ox, mut oy) = (ZERO, ZERO, ZERO, ZERO, ZERO, ZERO);
+                for l in 0..LANES {
+                    (x[l], y[l], ox[l], oy[l]) = (side * next(), side * next(), side * next(), side * next());
+                    let angle = std::f32::consts::TAU * next();
+                    (cos[l], sin[l]) = (angle.cos(), angle.sin());
+                }
+                let (u, v) = M::bearing(&M::frame(x, y, cos, sin), ox, oy);
+                for l in 0..LANES {
+                    let (rx, ry) = (ox[l] as f64 - x[l] as f64, oy[l] as f64 - y[l] as f64);
+                    let (c, s) = (cos[l] as f64, sin[l] as f64);
+                    let (want_u, want_v) = (rx * c + ry * s, ry * c - rx * s);
+                    worst = worst.max((u[l] as f64 - want_u).abs().max((v[l] as f64 - want_v).abs()) / ulp);
+                }
+            }
+        }
+        worst
+    }
+
+    #[test]
+    #[allow(clippy::print_stderr)] // the measured errors, for `--nocapture`
+    fn fast_bearings_are_within_a_few_ulps_of_the_world() {
+        let check = |name: &str, worst: f64| {
+            eprintln!("{name} bearing: error {worst:.2} units in the last place of the world's side");
+            assert!(worst < 4.0, "{name} bearing: error {worst} units in the last place of the side");
+        };
+        check("exact", bearing_error::<Exact>());
+        fast_variants!(bearing_error -> f64, check);
     }
 
     /// `M`'s quadrant sums of `objects` (`(u, v, value)` per lane) against the exact ones:
