@@ -40,7 +40,7 @@ fn rollout(c: &mut Criterion) {
         g.bench_function(format!("lanes/{}", kernel.name()), |b| {
             // The rollout and the observation lists, as before `observe` was a call of its own.
             b.iter(|| {
-                lanes.run(kernel, &d, &world, black_box(&w), LANES, &failed);
+                assert!(lanes.run(kernel, &d, &world, black_box(&w), LANES, &failed));
                 lanes.observe(kernel != Kernel::Baseline, &world, &d.reward, LANES);
             })
         });
@@ -116,7 +116,7 @@ fn lane_rewards(c: &mut Criterion) {
     let w = weights(LANES * d.n_rovers() * d.n_weights());
     let failed = vec![false; d.n_rovers()];
     let mut lanes = LaneRollout::new();
-    lanes.run(Kernel::best(), &d, &world, &w, LANES, &failed);
+    assert!(lanes.run(Kernel::best(), &d, &world, &w, LANES, &failed));
     let (xs, ys) = lanes.positions();
     let pois = PoiView { x: &world.poi_x, y: &world.poi_y, value: &world.poi_value };
     let mut scorer = LaneScorer::new();

@@ -51,8 +51,8 @@ pub fn first_non_finite(values: &[f32]) -> Option<usize> {
     first_non_finite_in_blocks(values)
 }
 
-/// [`first_non_finite`] compiled for AVX2: eight lanes a step instead of SSE2's four (every
-/// batch is scanned once, in-process or by the evaluator process that takes it).
+/// [`first_non_finite`] compiled for AVX2: eight lanes a step instead of SSE2's four (what
+/// [`Evaluator::check`] and the scalar kernel scan with; the lane kernels check on the way).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn first_non_finite_avx2(values: &[f32]) -> Option<usize> {
@@ -164,9 +164,19 @@ impl Evaluator {
         self.domain.n_rovers() * self.domain.n_weights()
     }
 
-    /// Checks a batch once: [`Evaluator::evaluate_checked`] then evaluates it without
-    /// checking again ([`Evaluator::evaluate`] does both).
+    /// Checks a batch once, every weight's finiteness included: [`Evaluator::evaluate_checked`]
+    /// then evaluates it without checking again. ([`Evaluator::evaluate`] checks the weights
+    /// on the way instead, which costs less than this scan.)
     pub fn check<'a>(&self, batch: &Batch<'a>, out_len: usize) -> Result<Checked<'a>, BatchError> {
+        let checked = self.check_shape(batch, out_len)?;
+        if let Some(k) = first_non_finite(batch.weights) {
+            return Err(BatchError::non_finite(k, &self.domain));
+        }
+        Ok(checked)
+    }
+
+    /// [`Evaluator::check`] but for the weights' finiteness.
+    fn check_shape<'a>(&self, batch: &Batch<'a>, out_len: usize) -> Result<Checked<'a>, BatchError> {
         let n = self.domain.n_rovers();
         let per_team = self.team_len();
         if !batch.weights.len().is_multiple_of(per_team) {
@@ -179,24 +189,23 @@ impl Evaluator {
         if out_len != teams * n {
             return Err(BatchError::OutputSize { len: out_len, agents: teams * n });
         }
-        if let Some(k) = first_non_finite(batch.weights) {
-            return Err(BatchError::non_finite(k, &self.domain));
-        }
         Ok(Checked { batch: *batch, teams, out_len })
     }
 
-    /// Evaluates every team of `batch` into `out` (`teams x n_rovers`).
+    /// Evaluates every team of `batch` into `out` (`teams x n_rovers`). The same errors as
+    /// [`Evaluator::check`], with the first NaN or infinite weight named; the lane kernels
+    /// find one on the way (`out` is then left partly written).
     pub fn evaluate(&mut self, batch: &Batch<'_>, out: &mut [AgentOutcome]) -> Result<(), BatchError> {
-        let checked = self.check(batch, out.len())?;
-        self.run(&checked.batch, out, None);
-        Ok(())
+        let checked = self.check_shape(batch, out.len())?;
+        self.run(&checked.batch, out, None)
     }
 
     /// [`Evaluator::evaluate`] of a batch [`Evaluator::check`] accepted (on this evaluator or
     /// a clone of it), into the `out` it was checked for.
     pub fn evaluate_checked(&mut self, checked: &Checked<'_>, out: &mut [AgentOutcome]) {
         assert_eq!(out.len(), checked.out_len, "evaluate_checked: not the `out` the batch was checked for");
-        self.run(&checked.batch, out, None);
+        let finite = self.run(&checked.batch, out, None);
+        debug_assert!(finite.is_ok(), "a checked batch's weights are finite");
     }
 
     /// Like [`Evaluator::evaluate`], and records every team's trajectory into `trajectories`
@@ -207,17 +216,25 @@ impl Evaluator {
         out: &mut [AgentOutcome],
         trajectories: &mut Vec<Trajectory>,
     ) -> Result<(), BatchError> {
-        let checked = self.check(batch, out.len())?;
+        let checked = self.check_shape(batch, out.len())?;
         trajectories.resize_with(checked.teams, Trajectory::default);
-        self.run(batch, out, Some(trajectories));
-        Ok(())
+        self.run(batch, out, Some(trajectories))
     }
 
-    /// Evaluates a checked batch with this evaluator's kernel.
-    fn run(&mut self, batch: &Batch<'_>, out: &mut [AgentOutcome], mut record: Option<&mut [Trajectory]>) {
+    /// Evaluates a batch of checked shape with this evaluator's kernel; the error of its first
+    /// NaN or infinite weight, if it has one.
+    fn run(
+        &mut self,
+        batch: &Batch<'_>,
+        out: &mut [AgentOutcome],
+        mut record: Option<&mut [Trajectory]>,
+    ) -> Result<(), BatchError> {
         let n = self.domain.n_rovers();
         let team_len = self.team_len();
         if self.kernel == Kernel::Scalar {
+            if let Some(k) = first_non_finite(batch.weights) {
+                return Err(BatchError::non_finite(k, &self.domain));
+            }
             for (t, (weights, agents)) in batch.weights.chunks_exact(team_len).zip(out.chunks_exact_mut(n)).enumerate()
             {
                 self.evaluate_team(weights, batch.failed, batch.kind, agents);
@@ -225,7 +242,7 @@ impl Evaluator {
                     trajectories[t].clone_from(&self.trajectory);
                 }
             }
-            return;
+            return Ok(());
         }
         let n_counted = counted_states(&self.domain.reward, self.domain.n_states()).len();
         let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
@@ -239,7 +256,13 @@ impl Evaluator {
         for (g, (weights, agents)) in batch.weights.chunks(LANES * team_len).zip(out.chunks_mut(LANES * n)).enumerate()
         {
             teams = weights.len() / team_len;
-            self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed);
+            if !self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed) {
+                // The groups before were finite: the first bad weight is in this one (where
+                // the scan finds it, as the kernel's check and the scan agree).
+                let from = g * LANES * team_len;
+                let k = first_non_finite(weights).map_or(from, |k| from + k);
+                return Err(BatchError::non_finite(k, &self.domain));
+            }
             if in_lanes {
                 let (xs, ys) = self.lanes.positions();
                 self.lane_rewards.score(wide, pois, xs, ys, n, params, batch.kind, teams, agents);
@@ -261,6 +284,7 @@ impl Evaluator {
             // What [`Evaluator::trajectory`] promises: the last team's, once per batch.
             self.lanes.trajectory(teams - 1, &mut self.trajectory);
         }
+        Ok(())
     }
 
     /// Evaluates one team (weights already checked) with the scalar rollout; the trajectory

@@ -137,7 +137,9 @@ impl LaneRollout {
 
     /// Rolls out `teams <= LANES` teams (`weights` is `teams x n_rovers x n_weights`): the
     /// trajectories ([`LaneRollout::positions`]); [`LaneRollout::observe`] lists what they
-    /// observe. `kernel` must be a lane kernel this CPU runs.
+    /// observe. `kernel` must be a lane kernel this CPU runs. `false`, with no rollout, if a
+    /// weight is NaN or infinite.
+    #[must_use]
     pub fn run(
         &mut self,
         kernel: Kernel,
@@ -146,7 +148,7 @@ impl LaneRollout {
         weights: &[f32],
         teams: usize,
         failed: &[bool],
-    ) {
+    ) -> bool {
         assert!(teams <= LANES && kernel != Kernel::Scalar && kernel.available());
         // No stale lists from an earlier run.
         self.observed.iter_mut().for_each(Vec::clear);
@@ -222,7 +224,7 @@ macro_rules! entry {
             weights: &[f32],
             teams: usize,
             failed: &[bool],
-        ) {
+        ) -> bool {
             run_lanes::<$math>(s, domain, world, weights, teams, failed)
         }
     };
@@ -256,7 +258,7 @@ fn run_lanes<M: LaneMath>(
     weights: &[f32],
     teams: usize,
     failed: &[bool],
-) {
+) -> bool {
     let n = world.n_rovers();
     let nw = domain.n_weights();
     let hidden = domain.hidden;
@@ -278,12 +280,24 @@ fn run_lanes<M: LaneMath>(
         s.places_for = (n, hidden);
     }
     M::transpose(&weights[..teams * n * nw], n * nw, &mut s.weights, &s.places);
+    // Whether every weight is finite, on the way: `acc + w 0` is NaN from the first NaN or
+    // infinite `w` on (the padding lanes are zeros), and `±0` otherwise. One operation per
+    // row, where a scan of the batch before (`first_non_finite`) read every weight once more.
+    let mut poison = ZERO;
     if M::SCALED_WEIGHTS {
         // Through `M` (`0 + w k` is the product): as a lane loop, it was vectorised across
         // the rows, with gathers and scatters.
         for row in s.weights.iter_mut() {
+            poison = M::mul_add(poison, *row, ZERO);
             *row = M::mul_add(ZERO, *row, [-std::f32::consts::LOG2_E; LANES]);
         }
+    } else {
+        for row in s.weights.iter() {
+            poison = M::mul_add(poison, *row, ZERO);
+        }
+    }
+    if poison.iter().any(|p| p.is_nan()) {
+        return false;
     }
     for j in 0..n {
         let (c, sn) = ((world.start_heading[j] as f64).cos() as f32, (world.start_heading[j] as f64).sin() as f32);
@@ -312,6 +326,7 @@ fn run_lanes<M: LaneMath>(
         s.traj_x[t * n..(t + 1) * n].copy_from_slice(&s.x);
         s.traj_y[t * n..(t + 1) * n].copy_from_slice(&s.y);
     }
+    true
 }
 
 /// The lane row of every weight of a team: rover by rover, each rover's `W1 [H][8]` block

@@ -104,15 +104,22 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
     let wake = links.batch_ready.listener_builder().create().map_err(|e| format!("listener: {e:?}"))?;
     let notify = links.result_ready.notifier_builder().create().map_err(|e| format!("notifier: {e:?}"))?;
     let me = std::process::id();
-    // Outcomes are evaluated straight into the loaned result sample.
-    let send = |header: ResultHeader, len: usize, fill: &mut dyn FnMut(&mut [AgentOutcome])| -> Result<(), String> {
-        let mut sample = results.loan_slice_uninit(len).map_err(|e| format!("loan result: {e:?}"))?;
-        *sample.user_header_mut() = header;
-        let mut sample = sample.write_from_fn(|_| AgentOutcome::default());
-        fill(sample.payload_mut());
-        sample.send().map_err(|e| format!("send result: {e:?}"))?;
-        Ok(())
-    };
+    // Outcomes are evaluated straight into the loaned result sample: a result sample of `len`
+    // outcomes that `fill` writes; if `fill` rejects the batch, the sample goes back to the
+    // pool unsent and the rejection is returned.
+    type Fill<'f> = dyn FnMut(&mut [AgentOutcome]) -> Result<(), WireError> + 'f;
+    let send_filled =
+        |header: ResultHeader, len: usize, fill: &mut Fill<'_>| -> Result<Result<(), WireError>, String> {
+            let mut sample = results.loan_slice_uninit(len).map_err(|e| format!("loan result: {e:?}"))?;
+            *sample.user_header_mut() = header;
+            let mut sample = sample.write_from_fn(|_| AgentOutcome::default());
+            if let Err(rejected) = fill(sample.payload_mut()) {
+                return Ok(Err(rejected));
+            }
+            sample.send().map_err(|e| format!("send result: {e:?}"))?;
+            Ok(Ok(()))
+        };
+    let send = |header: ResultHeader| send_filled(header, 0, &mut |_| Ok(())).map(|_| ());
     // A batch's outcomes wake only its session's thread, through the session's own event
     // service (opened on its first batch; `Links::session_done`); everything else, and a
     // session whose service does not open, wakes the learner's dispatcher.
@@ -143,7 +150,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         kind: ResultKind::Hello as u32,
         ..Default::default()
     };
-    send(hello, 0, &mut |_| {})?;
+    send(hello)?;
     announce(None);
     let mut evaluators: HashMap<u64, Evaluator> = HashMap::new();
     let mut learner = options.parent_pid;
@@ -197,37 +204,18 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                 drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
                 verdict = check(&h, sample.payload(), &evaluators);
             }
-            // The weights' check is the evaluator's own (run once, here, before the result
-            // sample is loaned): the header and layout were checked above.
-            let checked = verdict.and_then(|kind| {
-                let evaluator = &evaluators[&h.world_id];
-                let payload = sample.payload();
-                let weights_len = payload.len() - h.agents_per_team as usize;
-                failed.clear();
-                failed.extend(payload[weights_len..].iter().map(|&f| f != 0.0));
-                let batch = Batch { weights: &payload[..weights_len], failed: &failed, kind };
-                let agents = h.team_count as usize * h.agents_per_team as usize;
-                evaluator.check(&batch, agents).map_err(|e| match e {
-                    BatchError::NonFinite { .. } => WireError::NonFinite,
-                    _ => WireError::BadSize,
-                })
-            });
-            match checked {
-                Err(error) => {
-                    log(&format!("batch {}: rejected: {error}", h.batch_id));
-                    let header = ResultHeader {
-                        batch_id: h.batch_id,
-                        kind: ResultKind::Error as u32,
-                        error: error as u32,
-                        ..hello
-                    };
-                    send(header, 0, &mut |_| {})?;
-                    // The dispatcher too: a rejected sample may name no session.
-                    announce(Some(h.world_id));
-                    announce(None);
-                }
-                Ok(checked) => {
+            // The weights' finiteness is checked by the evaluation itself (the lane kernels'
+            // pass over them; the header and layout were checked above), into the loaned
+            // result sample: a rejected batch's sample goes back unsent, an error in its place.
+            let outcome = match verdict {
+                Err(error) => Err(error),
+                Ok(kind) => {
                     let evaluator = evaluators.get_mut(&h.world_id).expect("checked");
+                    let payload = sample.payload();
+                    let weights_len = payload.len() - h.agents_per_team as usize;
+                    failed.clear();
+                    failed.extend(payload[weights_len..].iter().map(|&f| f != 0.0));
+                    let batch = Batch { weights: &payload[..weights_len], failed: &failed, kind };
                     let header = ResultHeader {
                         batch_id: h.batch_id,
                         kind: ResultKind::Outcomes as u32,
@@ -236,8 +224,29 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                     };
                     worked = true;
                     let agents = h.team_count as usize * h.agents_per_team as usize;
-                    send(header, agents, &mut |out| evaluator.evaluate_checked(&checked, out))?;
+                    let mut evaluate = |out: &mut [AgentOutcome]| {
+                        evaluator.evaluate(&batch, out).map_err(|e| match e {
+                            BatchError::NonFinite { .. } => WireError::NonFinite,
+                            _ => WireError::BadSize,
+                        })
+                    };
+                    send_filled(header, agents, &mut evaluate)?
+                }
+            };
+            match outcome {
+                Ok(()) => announce(Some(h.world_id)),
+                Err(error) => {
+                    log(&format!("batch {}: rejected: {error}", h.batch_id));
+                    let header = ResultHeader {
+                        batch_id: h.batch_id,
+                        kind: ResultKind::Error as u32,
+                        error: error as u32,
+                        ..hello
+                    };
+                    send(header)?;
+                    // The dispatcher too: a rejected sample may name no session.
                     announce(Some(h.world_id));
+                    announce(None);
                 }
             }
         }
@@ -255,12 +264,12 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         // from a repeated hello while we have seen no learner.
         if learner.is_none() && last_hello.elapsed() > Duration::from_millis(500) {
             last_hello = Instant::now();
-            send(hello, 0, &mut |_| {})?;
+            send(hello)?;
             announce(None);
         }
     }
     let bye = ResultHeader { kind: ResultKind::Bye as u32, ..hello };
-    let _ = send(bye, 0, &mut |_| {});
+    let _ = send(bye);
     announce(None);
     Ok(())
 }

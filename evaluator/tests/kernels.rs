@@ -44,7 +44,7 @@ fn lane_trajectories_equal_the_scalar_rollout_bit_for_bit() {
             failed[d.n_rovers() / 2] = d.n_rovers() > 2;
             for kernel in Kernel::ALL.into_iter().filter(|k| *k != Kernel::Scalar && k.exact() && k.available()) {
                 let mut lanes = LaneRollout::new();
-                lanes.run(kernel, &d, &world, &w, LANES, &failed);
+                assert!(lanes.run(kernel, &d, &world, &w, LANES, &failed));
                 lanes.observe(kernel != Kernel::Baseline, &world, &d.reward, LANES);
                 let mut scalar = Rollout::new();
                 for l in 0..LANES {
@@ -132,7 +132,7 @@ fn scalar_and_lanes(kernel: Kernel, d: &Domain, world: &World, w: &[f32]) -> Vec
     let team = d.n_rovers() * d.n_weights();
     let failed = vec![false; d.n_rovers()];
     let mut lanes = LaneRollout::new();
-    lanes.run(kernel, d, world, w, LANES, &failed);
+    assert!(lanes.run(kernel, d, world, w, LANES, &failed));
     let mut scalar = Rollout::new();
     (0..LANES)
         .map(|l| {
@@ -223,11 +223,11 @@ fn fast_kernels_are_deterministic() {
     let world = World::generate(&d, 4);
     for kernel in fast_kernels() {
         let (mut a, mut b) = (LaneRollout::new(), LaneRollout::new());
-        a.run(kernel, &d, &world, &w, LANES, &failed);
-        b.run(kernel, &d, &world, &w, LANES, &failed);
+        assert!(a.run(kernel, &d, &world, &w, LANES, &failed));
+        assert!(b.run(kernel, &d, &world, &w, LANES, &failed));
         // Team 5 alone, in lane 0 of a partial group: lanes do not interact.
         let mut alone = LaneRollout::new();
-        alone.run(kernel, &d, &world, &w[5 * team..6 * team], 1, &failed);
+        assert!(alone.run(kernel, &d, &world, &w[5 * team..6 * team], 1, &failed));
         for l in 0..LANES {
             let (mut ta, mut tb) = (Trajectory::default(), Trajectory::default());
             a.trajectory(l, &mut ta);

@@ -5,7 +5,7 @@ use rand::RngExt;
 use rand_distr::StandardNormal;
 use stepstone_evaluator::reference::{self, RoverState};
 use stepstone_evaluator::rollout::{Rollout, TeamState};
-use stepstone_evaluator::{Batch, Evaluator, World};
+use stepstone_evaluator::{Batch, BatchError, Evaluator, Kernel, World};
 use stepstone_shared::rng::{Stream, stream_rng};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -194,6 +194,60 @@ fn min_poi_separation_is_respected() {
             let dist = ((w.poi_x[p] - w.poi_x[q]).powi(2) + (w.poi_y[p] - w.poi_y[q]).powi(2)).sqrt();
             assert!(dist >= 4.0 - 1e-5);
         }
+    }
+}
+
+/// The lane kernels check the weights on the way (in the transpose's pass over them), not
+/// by a scan before: wherever a NaN or infinity sits (in a 16-column block of the transpose
+/// or in its scalar tail, in a full lane group or in the part one), `evaluate` names the
+/// first one as `check`'s scan does, on every kernel, and the evaluator works on after it.
+#[test]
+fn every_kernel_names_the_first_bad_weight_as_the_scan_does() {
+    let d = domain("coupling = 3");
+    let team_len = d.n_rovers() * d.n_weights();
+    let teams = 30;
+    let clean = random_weights(teams * team_len, 3);
+    let failed = vec![false; d.n_rovers()];
+    let expected = {
+        let mut out = vec![AgentOutcome::default(); teams * d.n_rovers()];
+        let mut fresh = Evaluator::for_seed(&d, 1).with_kernel(Kernel::Portable).unwrap();
+        let batch = Batch { weights: &clean, failed: &failed, kind: RewardKind::Dpp };
+        fresh.evaluate(&batch, &mut out).unwrap();
+        out
+    };
+    // The transpose takes 16 columns of a team's 1212 at a time, the last 12 one by one.
+    let places = [0, 5, team_len - 1, 7 * team_len + 1199, 7 * team_len + 1200, 15 * team_len + 1211];
+    let places = places.into_iter().chain([16 * team_len, 29 * team_len + 600, teams * team_len - 1]);
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let mut evaluator = Evaluator::for_seed(&d, 1).with_kernel(kernel).unwrap();
+        let mut out = vec![AgentOutcome::default(); teams * d.n_rovers()];
+        let mut trajectories = Vec::new();
+        for at in places.clone() {
+            for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                let mut weights = clean.clone();
+                weights[at] = bad;
+                // A later one too, in another lane group where there is room: not the one named.
+                if let Some(later) = weights.get_mut(at + 17 * team_len) {
+                    *later = f32::NAN;
+                }
+                let batch = Batch { weights: &weights, failed: &failed, kind: RewardKind::Dpp };
+                let want = evaluator.check(&batch, out.len()).unwrap_err();
+                assert_eq!(want, BatchError::non_finite(at, &d), "the scan, {bad} at {at}");
+                let got = evaluator.evaluate(&batch, &mut out).unwrap_err();
+                assert_eq!(got, want, "kernel {}: {bad} at {at}", kernel.name());
+                let got = evaluator.evaluate_recording(&batch, &mut out, &mut trajectories).unwrap_err();
+                assert_eq!(got, want, "kernel {} (recording): {bad} at {at}", kernel.name());
+            }
+        }
+        // Nothing left over from the rejected batches.
+        let batch = Batch { weights: &clean, failed: &failed, kind: RewardKind::Dpp };
+        evaluator.evaluate(&batch, &mut out).unwrap();
+        // (Outcome lists are long: `assert!`, not `assert_eq!`.)
+        assert!(!kernel.exact() || out == expected, "kernel {}: not the exact outcomes", kernel.name());
+        let mut again = Evaluator::for_seed(&d, 1).with_kernel(kernel).unwrap();
+        let mut fresh = vec![AgentOutcome::default(); out.len()];
+        again.evaluate(&batch, &mut fresh).unwrap();
+        assert!(out == fresh, "kernel {}: not a fresh evaluator's outcomes after the rejected batches", kernel.name());
     }
 }
 

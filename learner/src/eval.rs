@@ -108,14 +108,16 @@ impl Session for InProcessSession {
         out: &mut [AgentOutcome],
     ) -> anyhow::Result<()> {
         let batch = Batch { weights, failed, kind };
-        let checked = self.evaluator.check(&batch, out.len())?;
-        if !self.parallel || checked.teams() <= stepstone_evaluator::kernel::LANES {
-            self.evaluator.evaluate_checked(&checked, out);
+        let group = stepstone_evaluator::kernel::LANES;
+        if !self.parallel || weights.len() <= group * self.evaluator.team_len() {
+            // The weights' finiteness checked on the way, not by a scan before.
+            self.evaluator.evaluate(&batch, out)?;
             return Ok(());
         }
+        // Checked first here, so a bad weight is named the same way whatever the tasks' order.
+        self.evaluator.check(&batch, out.len())?;
         // Whole lane groups per task, so the split never changes what a kernel computes.
         let n = self.evaluator.domain().n_rovers();
-        let group = stepstone_evaluator::kernel::LANES;
         let team_len = self.evaluator.team_len();
         let template = &self.evaluator;
         weights.par_chunks(group * team_len).zip(out.par_chunks_mut(group * n)).try_for_each_init(
