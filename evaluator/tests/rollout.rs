@@ -260,6 +260,8 @@ fn bad_batches_are_rejected_before_any_work() {
     let mut out = vec![AgentOutcome::default(); 24];
     let short = &weights[..weights.len() - 1];
     assert!(evaluator.evaluate(&Batch { weights: short, failed: &failed, kind: RewardKind::G }, &mut out).is_err());
+    // In the first lane group: found before that group's rollout, so nothing is written (a
+    // bad weight in a later group leaves the groups before it written).
     weights[101 * 12 + 101 * 3 + 7] = f32::NAN;
     let err =
         evaluator.evaluate(&Batch { weights: &weights, failed: &failed, kind: RewardKind::G }, &mut out).unwrap_err();

@@ -200,7 +200,9 @@ fn check(h: &RequestHeader, payload: &[f32], n: usize, nw: usize) -> Result<Opti
     if payload.len() != h.team_count as usize * n * nw {
         return Err(WireError::BadSize);
     }
-    if payload.iter().any(|w| !w.is_finite()) {
+    // The vectorised scan (a short-circuiting `any` is not vectorised): the request is
+    // answered with this status, before the session sees it.
+    if stepstone_evaluator::first_non_finite(payload).is_some() {
         return Err(WireError::NonFinite);
     }
     Ok(Some(kind))
