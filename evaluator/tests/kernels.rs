@@ -240,3 +240,27 @@ fn fast_kernels_are_deterministic() {
         }
     }
 }
+
+#[test]
+fn a_lane_rollout_reused_across_worlds_and_settings_gives_a_fresh_ones_trajectories() {
+    // Its scratch (the weights' places, the start headings' cosines and sines) is kept between
+    // runs: each run must still take the world and setting it is given.
+    let settings: Vec<Domain> = ["coupling = 3", "coupling = 2\nrovers = [5]\npois = 4\nhidden = 4"]
+        .iter()
+        .map(|text| Domain::from_toml(text).unwrap())
+        .collect();
+    for kernel in Kernel::ALL.into_iter().filter(|k| *k != Kernel::Scalar && k.available()) {
+        let mut reused = LaneRollout::new();
+        for (round, (d, seed)) in
+            [(0, 1), (0, 2), (1, 2), (0, 1)].into_iter().map(|(s, w)| (&settings[s], w)).enumerate()
+        {
+            let world = World::generate(d, seed);
+            let w = weights(LANES * d.n_rovers() * d.n_weights(), 70 + seed, 1.0);
+            let failed = vec![false; d.n_rovers()];
+            let mut fresh = LaneRollout::new();
+            assert!(reused.run(kernel, d, &world, &w, LANES, &failed));
+            assert!(fresh.run(kernel, d, &world, &w, LANES, &failed));
+            assert!(reused.positions() == fresh.positions(), "kernel {}, round {round}", kernel.name());
+        }
+    }
+}
