@@ -107,6 +107,11 @@ pub struct LaneRollout {
     y: LaneBuf,
     cos: LaneBuf,
     sin: LaneBuf,
+    /// The headings after this step's motion, swapped with `cos` and `sin` after it: a
+    /// heading kept in place (`cos = turn ? new : cos`) LLVM stores with `vmaskmovps` for
+    /// AVX2, tens of cycles on AMD Zen 3.
+    next_cos: LaneBuf,
+    next_sin: LaneBuf,
     /// `n_rovers x n_weights`, lane `l` = team `l`; each rover's `W1` input-major.
     weights: LaneBuf,
     hidden: LaneBuf,
@@ -267,7 +272,7 @@ fn run_lanes<M: LaneMath>(
     let hidden = domain.hidden;
     s.n_rovers = n;
     // Every buffer below is overwritten before it is read: resized, not cleared.
-    for v in [&mut s.x, &mut s.y, &mut s.cos, &mut s.sin] {
+    for v in [&mut s.x, &mut s.y, &mut s.cos, &mut s.sin, &mut s.next_cos, &mut s.next_sin] {
         v.resize(n, ZERO);
     }
     s.weights.resize(n * nw, ZERO);
@@ -530,10 +535,11 @@ fn motion<M: LaneMath>(s: &mut LaneRollout, domain: &Domain, failed: &[bool]) {
     let clamp = domain.bounds == WorldBounds::Clamp;
     for j in 0..s.n_rovers {
         if failed[j] {
+            (s.next_cos[j], s.next_sin[j]) = (s.cos[j], s.sin[j]);
             continue;
         }
         let (o0, o1) = (s.outputs[j * N_OUTPUTS], s.outputs[j * N_OUTPUTS + 1]);
-        let (x, y, c, sn) = (&mut s.x[j], &mut s.y[j], &mut s.cos[j], &mut s.sin[j]);
+        let (x, y, c, sn) = (&mut s.x[j], &mut s.y[j], &s.cos[j], &s.sin[j]);
         let (mut dx, mut dy) = (ZERO, ZERO);
         for l in 0..LANES {
             let dxb = reach * (o0[l] - 0.5);
@@ -543,7 +549,7 @@ fn motion<M: LaneMath>(s: &mut LaneRollout, domain: &Domain, failed: &[bool]) {
             x[l] += dx[l];
             y[l] += dy[l];
         }
-        (*c, *sn) = M::turn(dx, dy, MIN_TURN_STEP, *c, *sn);
+        (s.next_cos[j], s.next_sin[j]) = M::turn(dx, dy, MIN_TURN_STEP, *c, *sn);
         if clamp {
             for l in 0..LANES {
                 x[l] = x[l].clamp(0.0, domain.width);
@@ -551,4 +557,6 @@ fn motion<M: LaneMath>(s: &mut LaneRollout, domain: &Domain, failed: &[bool]) {
             }
         }
     }
+    std::mem::swap(&mut s.cos, &mut s.next_cos);
+    std::mem::swap(&mut s.sin, &mut s.next_sin);
 }

@@ -323,6 +323,51 @@ impl LaneMath for ExactAvx2 {
         }
     }
 
+    // `max`, `equal` and `pick` as intrinsics too: as lane loops, `acc = max(x, acc)` on
+    // memory (the lane rewards' maxima over states) became a compare and a masked store
+    // (`vmaskmovps`), about 1 cycle on Intel and tens on AMD Zen 3, where it was 40% of the
+    // reward scoring's time. `vmaxps` is `a > b ? a : b` (with `b` for equal values and NaNs),
+    // the lane loop's bits.
+    #[inline(always)]
+    fn max(a: Lanes, b: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: only inlined into kernels compiled with AVX2 (see the module doc).
+        unsafe {
+            let (a, b) = (avx2::load(a), avx2::load(b));
+            avx2::store([_mm256_max_ps(a[0], b[0]), _mm256_max_ps(a[1], b[1])])
+        }
+    }
+
+    #[inline(always)]
+    fn equal(ids: &LaneIds, id: u32) -> LaneIds {
+        use std::arch::x86_64::*;
+        // SAFETY: 16 readable and writable `u32`s; the caller runs with AVX2.
+        unsafe {
+            let id = _mm256_set1_epi32(id as i32);
+            let mut out = [0; LANES];
+            for h in 0..2 {
+                let ids = _mm256_loadu_si256(ids.as_ptr().add(8 * h).cast());
+                _mm256_storeu_si256(out.as_mut_ptr().add(8 * h).cast(), _mm256_cmpeq_epi32(ids, id));
+            }
+            out
+        }
+    }
+
+    #[inline(always)]
+    fn pick(m: &LaneIds, a: Lanes, b: Lanes) -> Lanes {
+        use std::arch::x86_64::*;
+        // SAFETY: as above. `blendv` takes each lane's sign bit: the masks are all ones or 0.
+        unsafe {
+            let (a, b) = (avx2::load(a), avx2::load(b));
+            let mut out = b;
+            for h in 0..2 {
+                let m = _mm256_castsi256_ps(_mm256_loadu_si256(m.as_ptr().add(8 * h).cast()));
+                out[h] = _mm256_blendv_ps(b[h], a[h], m);
+            }
+            avx2::store(out)
+        }
+    }
+
     // `mul_add` and `add` as intrinsics (a separate multiply and add, correctly rounded: the
     // same bits): written as lane loops, a loop around them (the forward pass's units) was
     // vectorised across its iterations instead, with gathers.
@@ -1080,9 +1125,9 @@ mod tests {
     }
 
     /// The overridden lane compares and selects of `M` give the default ones' bits on ties,
-    /// signed zeros and infinities.
+    /// signed zeros, infinities and NaNs.
     fn check_selects<M: LaneMath>() {
-        let special = [0.0, -0.0, 1.0, -1.0, 0.5, f32::INFINITY, f32::NEG_INFINITY, 3.0e-39, 2.5];
+        let special = [0.0, -0.0, 1.0, -1.0, 0.5, f32::INFINITY, f32::NEG_INFINITY, 3.0e-39, 2.5, f32::NAN];
         let (mut a, mut b) = (ZERO, ZERO);
         for l in 0..LANES {
             a[l] = special[l % special.len()];
