@@ -132,9 +132,6 @@ pub struct LaneRollout {
     masks: Vec<u32>,
     /// Per lane: the observations of the last run, as [`crate::reward::observe`] lists them.
     observed: Vec<Vec<Observed>>,
-    /// The start headings' `(cos, sin)`, and the bits of the headings they are for.
-    start_cos_sin: Vec<(f32, f32)>,
-    start_for: Vec<u32>,
     n_rovers: usize,
 }
 
@@ -307,17 +304,8 @@ fn run_lanes<M: LaneMath>(
     if poison.iter().any(|p| p.is_nan()) {
         return false;
     }
-    // The start headings' cosines and sines (in `f64`, as the scalar rollout takes them),
-    // once per world rather than per group: 24 calls to `libm` were about 0.5% of a group.
-    let bits = world.start_heading.iter().map(|h| h.to_bits());
-    if !s.start_for.iter().copied().eq(bits.clone()) {
-        s.start_for.clear();
-        s.start_for.extend(bits);
-        s.start_cos_sin.clear();
-        s.start_cos_sin.extend(world.start_heading.iter().map(|&h| ((h as f64).cos() as f32, (h as f64).sin() as f32)));
-    }
     for j in 0..n {
-        let (c, sn) = s.start_cos_sin[j];
+        let (c, sn) = (world.start_cos[j], world.start_sin[j]);
         s.x[j] = [world.start_x[j]; LANES];
         s.y[j] = [world.start_y[j]; LANES];
         s.cos[j] = [c; LANES];

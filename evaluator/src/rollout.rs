@@ -43,9 +43,9 @@ impl TeamState {
         self.y.clear();
         self.y.extend_from_slice(&world.start_y);
         self.cos.clear();
-        self.cos.extend(world.start_heading.iter().map(|&h| (h as f64).cos() as f32));
+        self.cos.extend_from_slice(&world.start_cos);
         self.sin.clear();
-        self.sin.extend(world.start_heading.iter().map(|&h| (h as f64).sin() as f32));
+        self.sin.extend_from_slice(&world.start_sin);
     }
 }
 

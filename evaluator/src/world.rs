@@ -14,6 +14,10 @@ pub struct World {
     pub start_y: Vec<f32>,
     /// Start headings in radians, `[0, 2pi)`.
     pub start_heading: Vec<f32>,
+    /// Their cosines and sines (in `f64`, rounded to `f32`): every rollout's start headings,
+    /// computed once per world rather than per team or lane group.
+    pub start_cos: Vec<f32>,
+    pub start_sin: Vec<f32>,
     /// Type of every rover.
     pub rover_types: Vec<u8>,
 }
@@ -58,7 +62,19 @@ impl World {
             start_y.push((y0 + rng.random::<f64>() * side) as f32);
             start_heading.push((rng.random::<f64>() * std::f64::consts::TAU) as f32);
         }
-        World { poi_x, poi_y, poi_value, start_x, start_y, start_heading, rover_types: domain.rover_types.clone() }
+        let start_cos = start_heading.iter().map(|&h| (h as f64).cos() as f32).collect();
+        let start_sin = start_heading.iter().map(|&h| (h as f64).sin() as f32).collect();
+        World {
+            poi_x,
+            poi_y,
+            poi_value,
+            start_x,
+            start_y,
+            start_heading,
+            start_cos,
+            start_sin,
+            rover_types: domain.rover_types.clone(),
+        }
     }
 
     pub fn n_pois(&self) -> usize {

@@ -243,8 +243,8 @@ fn fast_kernels_are_deterministic() {
 
 #[test]
 fn a_lane_rollout_reused_across_worlds_and_settings_gives_a_fresh_ones_trajectories() {
-    // Its scratch (the weights' places, the start headings' cosines and sines) is kept between
-    // runs: each run must still take the world and setting it is given.
+    // Its scratch (the weights' places among it) is kept between runs: each run must still
+    // take the world and setting it is given.
     let settings: Vec<Domain> = ["coupling = 3", "coupling = 2\nrovers = [5]\npois = 4\nhidden = 4"]
         .iter()
         .map(|text| Domain::from_toml(text).unwrap())
