@@ -172,10 +172,11 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
             announced = batches.has_samples().unwrap_or(false);
             std::hint::spin_loop();
         }
-        if !announced {
-            let _ = wake.timed_wait(|_| {}, Duration::from_millis(200));
+        if announced {
+            let _ = wake.try_wait(|_| {});
+        } else {
+            stepstone_shared::wire::wait_for_notification(&wake, Duration::from_millis(200));
         }
-        let _ = wake.try_wait(|_| {});
         worked = false;
         drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
         loop {

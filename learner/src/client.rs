@@ -139,7 +139,7 @@ impl Client {
             if Instant::now() > deadline {
                 bail!("no answer to request {request_id} within {:?}", self.timeout);
             }
-            let _ = self.wake.timed_wait(|_| {}, Duration::from_millis(50));
+            stepstone_shared::wire::wait_for_notification(&self.wake, Duration::from_millis(50));
         }
     }
 }

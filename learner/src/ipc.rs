@@ -466,8 +466,7 @@ fn dispatch(shared: &Shared, listener: &iceoryx2::port::listener::Listener<Ipc>)
         if shared.lock().shutting_down {
             return;
         }
-        let _ = listener.timed_wait(|_| {}, Duration::from_millis(20));
-        let _ = listener.try_wait(|_| {});
+        stepstone_shared::wire::wait_for_notification(listener, Duration::from_millis(20));
         if let Err(e) = drain(shared) {
             shared.lock().dispatcher_error = Some(e);
             shared.changed.notify_all();
@@ -856,8 +855,7 @@ impl PoolSession {
                     // (a result another thread drained meanwhile is in `pending` by then); a
                     // lost batch, or a rejection the dispatcher took, is seen at the timeout.
                     drop(state);
-                    let _ = self.done.timed_wait(|_| {}, Duration::from_millis(20));
-                    let _ = self.done.try_wait(|_| {});
+                    stepstone_shared::wire::wait_for_notification(&self.done, Duration::from_millis(20));
                 }
             }
             if !resend.is_empty() {

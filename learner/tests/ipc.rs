@@ -9,7 +9,7 @@ use stepstone::ipc::{PoolOptions, ProcessPool, files_of};
 use stepstone_evaluator::server::process_alive;
 use stepstone_shared::wire::{
     BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, ResultHeader, ResultKind, ServiceNames, Sizing, VERSION, WireError,
-    WorldHeader,
+    WorldHeader, wait_for_notification,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -421,6 +421,66 @@ fn a_busy_evaluator_keeps_taking_the_samples_of_a_later_publisher() {
             longest * 3 < all,
             "round {round}: a send to the other publisher waited {longest:?} of the {all:?} the evaluator took for its own batches"
         );
+    }
+}
+
+#[test]
+fn waits_end_on_a_notification_or_at_the_timeout() {
+    let service = format!("wait-test-{}", std::process::id());
+    let names = ServiceNames::new(&service).unwrap();
+    let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
+    let links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
+    let listener = links.batch_ready.listener_builder().create().unwrap();
+    let notifier = links.batch_ready.notifier_builder().create().unwrap();
+    let long = Duration::from_secs(20);
+    // Nothing sent: the wait lasts its timeout (rounded up to whole milliseconds).
+    let start = Instant::now();
+    wait_for_notification(&listener, Duration::from_micros(30_500));
+    let waited = start.elapsed();
+    assert!(waited >= Duration::from_millis(31) && waited < long, "waited {waited:?}");
+    // A notification sent before the wait: it returns at once and takes it, so the next
+    // wait sleeps again.
+    notifier.notify().unwrap();
+    let start = Instant::now();
+    wait_for_notification(&listener, long);
+    assert!(start.elapsed() < Duration::from_secs(5));
+    assert_eq!(listener.try_wait(|_| {}).unwrap(), 0, "the wait took the notification");
+    // The state a drain that races a notifier can leave behind: the listener's shared state
+    // says "notified", its socket is empty (its datagram taken here by hand). Notifiers then
+    // send nothing on the socket: the wait must not sleep on it.
+    notifier.notify().unwrap();
+    // SAFETY: the descriptor is the listener's, open for the call; `recv` writes at most 32
+    // bytes into the 32-byte buffer.
+    let taken = unsafe {
+        let mut buffer = [0u8; 32];
+        libc::recv(listener.file_descriptor().native_handle(), buffer.as_mut_ptr().cast(), 32, libc::MSG_DONTWAIT)
+    };
+    assert_eq!(taken, 1, "the notification's datagram");
+    let start = Instant::now();
+    wait_for_notification(&listener, long);
+    assert!(start.elapsed() < Duration::from_secs(5), "the wait slept on a notification already recorded");
+    // Notifications from another thread during the waits, as fast as it can send them: no
+    // wait sleeps through them.
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                notifier.notify().unwrap();
+            }
+        });
+        let slowest = (0..20_000)
+            .map(|_| {
+                let start = Instant::now();
+                wait_for_notification(&listener, Duration::from_secs(2));
+                start.elapsed()
+            })
+            .max();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        assert!(slowest < Some(Duration::from_secs(1)), "a wait slept through notifications: {slowest:?}");
+    });
+    drop((listener, links, node));
+    for path in files_of(&service) {
+        let _ = std::fs::remove_file(path);
     }
 }
 

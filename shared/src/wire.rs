@@ -315,6 +315,39 @@ impl Links {
     }
 }
 
+/// Waits until `listener` has a notification or `timeout` has passed, then takes every
+/// notification waiting (the callers then look at what arrived). The same as iceoryx2's
+/// `timed_wait` followed by `try_wait`, in fewer system calls: `timed_wait` switches the
+/// listener's socket to blocking and sets its timeout before each wait, and back to
+/// non-blocking for the drain after it (four `fcntl` and a `setsockopt` per wait, on every
+/// batch); a `poll` of the socket leaves it non-blocking. A signal ends the wait early, as it
+/// does `timed_wait`'s.
+pub fn wait_for_notification<S: iceoryx2::service::Service>(
+    listener: &iceoryx2::port::listener::Listener<S>,
+    timeout: std::time::Duration,
+) where
+    iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
+{
+    // A notifier sends nothing on the socket while the listener's shared state still says
+    // "notified", which a drain racing the notifier can leave behind with the socket empty;
+    // `timed_wait` returns at once on that state, a `poll` would sleep through the
+    // notifications that follow. The drain resets that state, and the notifications it counts
+    // (they are recorded before anything is sent) mean there is no need to wait.
+    if !matches!(listener.try_wait(|_| {}), Ok(0)) {
+        return;
+    }
+    // SAFETY: the descriptor stays owned by `listener`, which outlives the call; `poll` only
+    // reads it.
+    let fd = unsafe { listener.file_descriptor().native_handle() };
+    let mut polled = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+    // Rounded up: a wait of less than a millisecond is not a busy loop.
+    let millis = timeout.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
+    // SAFETY: one valid `pollfd`, `nfds` 1. Its result needs no check: whatever ended it (data,
+    // the timeout, a signal, an error on the socket), the drain below takes what is there.
+    unsafe { libc::poll(&mut polled, 1, millis) };
+    let _ = listener.try_wait(|_| {});
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

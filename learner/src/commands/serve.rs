@@ -129,8 +129,7 @@ pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Ev
             log("stopping");
             return Ok(());
         }
-        let _ = wake.timed_wait(|_| {}, Duration::from_millis(200));
-        let _ = wake.try_wait(|_| {});
+        stepstone_shared::wire::wait_for_notification(&wake, Duration::from_millis(200));
         while let Ok(Some(sample)) = inbox.receive() {
             let h = *sample.user_header();
             let verdict = check(&h, sample.payload(), n, nw);
