@@ -256,6 +256,40 @@ fn evaluator_command(options: &PoolOptions) -> anyhow::Result<Command> {
     )
 }
 
+/// Parts bigger than this many bytes are copied with streaming stores (see [`copy_weights`]).
+const STREAM_ABOVE: usize = 1 << 20;
+
+/// Copies `src` to `dst` (`src.len()` floats, not overlapping). A part bigger than a core's L2
+/// cache (see [`STREAM_ABOVE`]) goes with non-temporal stores: its lines would leave the cache
+/// before the evaluator reads them anyway, and a plain store first reads each line it writes.
+///
+/// # Safety
+/// `dst` is valid for `src.len()` writes of `f32` and does not overlap `src`.
+unsafe fn copy_weights(src: &[f32], dst: *mut f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::mem::size_of_val(src) > STREAM_ABOVE {
+        use std::arch::x86_64::{_mm_loadu_ps, _mm_sfence, _mm_stream_ps};
+        // SAFETY: the caller's contract covers every write below; SSE2 is in the x86-64 base.
+        unsafe {
+            // Plain writes up to the first 16-byte boundary of `dst`, then four floats per
+            // store, then the rest.
+            let head = (dst.align_offset(16)).min(src.len());
+            std::ptr::copy_nonoverlapping(src.as_ptr(), dst, head);
+            let body = (src.len() - head) / 4 * 4;
+            for k in (head..head + body).step_by(4) {
+                _mm_stream_ps(dst.add(k), _mm_loadu_ps(src.as_ptr().add(k)));
+            }
+            _mm_sfence();
+            std::ptr::copy_nonoverlapping(src.as_ptr().add(head + body), dst.add(head + body), src.len() - head - body);
+        }
+        return;
+    }
+    // The C library's `memcpy` (run-time dispatched: `rep movsb` or the widest vectors) rather
+    // than the baseline SSE2 loop the compiler made of a zip.
+    // SAFETY: the caller's contract.
+    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst, src.len()) };
+}
+
 /// The core this thread runs on now, where the system says.
 fn current_cpu() -> Option<usize> {
     #[cfg(target_os = "linux")]
@@ -732,12 +766,10 @@ impl PoolSession {
                 let src = &weights[team_start * team_len..(team_start + teams) * team_len];
                 let (dst, flags) = sample.payload_mut().split_at_mut(teams * team_len);
                 assert!(dst.len() == src.len() && flags.len() == failed.len(), "batch shape checked by the caller");
-                // The C library's `memcpy` (run-time dispatched: `rep movsb` or the widest
-                // vectors) rather than the baseline SSE2 loop the compiler made of a zip.
                 // SAFETY: `dst` and `src` have the same length (asserted) and do not overlap
                 // (the caller's memory and the loaned sample); `MaybeUninit<f32>` has the
                 // layout of `f32`.
-                unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<f32>(), src.len()) };
+                unsafe { copy_weights(src, dst.as_mut_ptr().cast::<f32>()) };
                 for (d, &f) in flags.iter_mut().zip(failed) {
                     d.write(flag(f));
                 }
@@ -914,5 +946,33 @@ impl Session for PoolSession {
         let mut out = vec![AgentOutcome::default(); self.domain.n_rovers()];
         e.evaluate(&stepstone_evaluator::Batch { weights: team, failed, kind: RewardKind::G }, &mut out)?;
         Ok(e.trajectory().clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The streaming copy of big parts gives the plain copy's bits, whatever the destination's
+    /// alignment and the length's remainder, and touches nothing past the part.
+    #[test]
+    fn big_parts_copy_exactly_at_every_alignment() {
+        let floats = STREAM_ABOVE / 4 + 37;
+        let src: Vec<f32> =
+            (0..floats).map(|k| f32::from_bits(0x3f80_0000 ^ (k as u32).wrapping_mul(2_654_435_761))).collect();
+        for len in [floats - 3, floats - 2, floats - 1, floats, 100] {
+            for offset in 0..4 {
+                let mut dst = vec![-7.0f32; floats + 8];
+                // SAFETY: `dst` holds `offset + len` floats and more; it does not overlap `src`.
+                unsafe { copy_weights(&src[..len], dst.as_mut_ptr().add(offset)) };
+                assert!(dst[..offset].iter().all(|&v| v == -7.0), "before the part, offset {offset}");
+                let copied = &dst[offset..offset + len];
+                assert!(
+                    copied.iter().zip(&src[..len]).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "len {len}, offset {offset}"
+                );
+                assert!(dst[offset + len..].iter().all(|&v| v == -7.0), "after the part, len {len}, offset {offset}");
+            }
+        }
     }
 }
