@@ -342,9 +342,14 @@ pub fn wait_for_notification<S: iceoryx2::service::Service>(
     let mut polled = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
     // Rounded up: a wait of less than a millisecond is not a busy loop.
     let millis = timeout.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
-    // SAFETY: one valid `pollfd`, `nfds` 1. Its result needs no check: whatever ended it (data,
-    // the timeout, a signal, an error on the socket), the drain below takes what is there.
-    unsafe { libc::poll(&mut polled, 1, millis) };
+    // SAFETY: one valid `pollfd`, `nfds` 1. Whatever ended it (data, the timeout, a signal),
+    // the drain below takes what is there.
+    let ready = unsafe { libc::poll(&mut polled, 1, millis) };
+    if ready > 0 && polled.revents & libc::POLLIN == 0 {
+        // An error on the socket, not data: it would end every wait at once, and the callers
+        // wait in loops. They look again after the timeout, as after a wait nothing ended.
+        std::thread::sleep(timeout);
+    }
     let _ = listener.try_wait(|_| {});
 }
 
