@@ -427,6 +427,8 @@ fn a_busy_evaluator_keeps_taking_the_samples_of_a_later_publisher() {
 #[test]
 fn waits_end_on_a_notification_or_at_the_timeout() {
     let service = format!("wait-test-{}", std::process::id());
+    // Declared first, so dropped last (after the node), also when an assertion fails.
+    let _clean = CleanFiles(service.clone());
     let names = ServiceNames::new(&service).unwrap();
     let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
     let links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
@@ -478,10 +480,6 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         assert!(slowest < Some(Duration::from_secs(1)), "a wait slept through notifications: {slowest:?}");
     });
-    drop((listener, links, node));
-    for path in files_of(&service) {
-        let _ = std::fs::remove_file(path);
-    }
 }
 
 #[test]
