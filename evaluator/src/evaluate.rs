@@ -114,6 +114,9 @@ pub struct Evaluator {
     /// The lane path of the rewards, for the settings it handles ([`LaneScorer::handles`]).
     lane_rewards: LaneScorer,
     trajectory: Trajectory,
+    /// The lane of the lane kernel's last run that [`Evaluator::trajectory`] still has to copy
+    /// into `trajectory` (taken when asked for, not after every batch).
+    trajectory_lane: Option<usize>,
 }
 
 impl Evaluator {
@@ -124,6 +127,7 @@ impl Evaluator {
         Evaluator {
             domain: domain.clone(),
             trajectory: Trajectory::new(domain.n_rovers(), domain.n_states()),
+            trajectory_lane: None,
             world,
             kernel: Kernel::best(),
             rollout: Rollout::new(),
@@ -261,6 +265,12 @@ impl Evaluator {
                 // the scan finds it, as the kernel's check and the scan agree).
                 let from = g * LANES * team_len;
                 let k = first_non_finite(weights).map_or(from, |k| from + k);
+                // A rejected group is not rolled out: the lanes still hold the group before
+                // (its last team was the last one evaluated), or, for the first group, what
+                // `trajectory_lane` already names.
+                if g > 0 {
+                    self.trajectory_lane = Some(LANES - 1);
+                }
                 return Err(BatchError::non_finite(k, &self.domain));
             }
             if in_lanes {
@@ -281,8 +291,8 @@ impl Evaluator {
             }
         }
         if teams > 0 {
-            // What [`Evaluator::trajectory`] promises: the last team's, once per batch.
-            self.lanes.trajectory(teams - 1, &mut self.trajectory);
+            // What [`Evaluator::trajectory`] promises: the last team's, copied when asked for.
+            self.trajectory_lane = Some(teams - 1);
         }
         Ok(())
     }
@@ -297,12 +307,19 @@ impl Evaluator {
         out: &mut [AgentOutcome],
     ) -> f32 {
         self.rollout.run(&self.domain, &self.world, weights, failed, &mut self.trajectory);
+        self.trajectory_lane = None;
         let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
         self.rewards.score(pois, &self.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
     }
 
-    /// The trajectory of the last team evaluated.
-    pub fn trajectory(&self) -> &Trajectory {
+    /// The trajectory of the last team rolled out. After a batch rejected for a NaN or
+    /// infinite weight, that is the last team before the lane group that holds it (the lane
+    /// kernels roll out group by group), or, with the scalar kernel (which checks every weight
+    /// first), the last team of the batch before.
+    pub fn trajectory(&mut self) -> &Trajectory {
+        if let Some(lane) = self.trajectory_lane.take() {
+            self.lanes.trajectory(lane, &mut self.trajectory);
+        }
         &self.trajectory
     }
 }

@@ -114,6 +114,49 @@ fn every_kernel_gives_the_same_rewards_for_any_batch_split() {
     }
 }
 
+/// `Evaluator::trajectory` is the last team's that was rolled out: after a batch, its last team;
+/// after a batch rejected for a bad weight, the last team before the group that holds it (the
+/// lane kernels roll out group by group; the scalar kernel checks every weight first).
+#[test]
+fn the_trajectory_is_the_last_rolled_out_teams() {
+    let d = Domain::from_toml("coupling = 3").unwrap();
+    let team = d.n_rovers() * d.n_weights();
+    let teams = 40; // lane groups of 16, 16 and 8
+    let failed = vec![false; d.n_rovers()];
+    let first = weights(teams * team, 11, 1.0);
+    let second = weights(teams * team, 12, 1.0);
+    let positions = |t: &Trajectory| -> Vec<u32> { t.x.iter().chain(&t.y).map(|v| v.to_bits()).collect() };
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let name = kernel.name();
+        // Each team's trajectory with this kernel, recorded by another evaluator.
+        let mut recorder = Evaluator::for_seed(&d, 3).with_kernel(kernel).unwrap();
+        let mut out = vec![AgentOutcome::default(); teams * d.n_rovers()];
+        let (mut of_first, mut of_second) = (Vec::new(), Vec::new());
+        let batch = |w| Batch { weights: w, failed: &failed, kind: RewardKind::Dpp };
+        recorder.evaluate_recording(&batch(&first), &mut out, &mut of_first).unwrap();
+        recorder.evaluate_recording(&batch(&second), &mut out, &mut of_second).unwrap();
+        assert_ne!(positions(&of_first[teams - 1]), positions(&of_second[15]), "the test needs different paths");
+
+        let mut e = Evaluator::for_seed(&d, 3).with_kernel(kernel).unwrap();
+        e.evaluate(&batch(&first), &mut out).unwrap();
+        assert_eq!(positions(e.trajectory()), positions(&of_first[teams - 1]), "{name}: after a batch");
+        // Asked for twice: the same.
+        assert_eq!(positions(e.trajectory()), positions(&of_first[teams - 1]), "{name}: asked again");
+        // A bad weight in team 20 (the second lane group).
+        let mut bad = second.clone();
+        bad[20 * team + 7] = f32::NAN;
+        e.evaluate(&batch(&bad), &mut out).unwrap_err();
+        let want = if kernel == Kernel::Scalar { &of_first[teams - 1] } else { &of_second[15] };
+        assert_eq!(positions(e.trajectory()), positions(want), "{name}: after a rejection in the second group");
+        // A bad weight in team 0: nothing rolled out, the trajectory stays.
+        e.evaluate(&batch(&second), &mut out).unwrap();
+        let mut bad = first.clone();
+        bad[3] = f32::INFINITY;
+        e.evaluate(&batch(&bad), &mut out).unwrap_err();
+        assert_eq!(positions(e.trajectory()), positions(&of_second[teams - 1]), "{name}: after a rejection in team 0");
+    }
+}
+
 #[test]
 fn best_kernel_is_available_and_names_round_trip() {
     assert!(Kernel::best().available());

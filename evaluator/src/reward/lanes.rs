@@ -305,17 +305,18 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
     totals.resize(n * V, ZERO);
     observes.clear();
     observes.resize(n, 0);
+    // Each POI's maxima start at zero: zeroed here once, then by the fold that reads them at
+    // the end of each POI (a separate fill per POI was a `memset` call, about 0.8% of a D++
+    // evaluation).
+    untouched.clear();
     untouched.resize(n, ZERO);
+    touched.clear();
     touched.resize(n * V, ZERO);
     let (untouched, touched) = (&mut untouched[..n], &mut touched[..n * V]);
     let mut g = ZERO;
     for ((&px, &py), &value) in pois.x.iter().zip(pois.y).zip(pois.value) {
         // The real team's time aggregate of this POI.
         let mut best = ZERO;
-        if counterfactuals {
-            untouched.fill(ZERO);
-            touched.fill(ZERO);
-        }
         for (t, bounds) in states.clone().zip(boxes.iter()) {
             // No lane has an observer (every value here is 0, which changes no maximum) when
             // the POI is far from the box around all rovers, or else by the distances.
@@ -431,11 +432,14 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
         }
         if counterfactuals {
             // The POI's changed value per rover and variant: the larger of the two maxima
-            // (a rover that never ranks here keeps the real aggregate, `untouched`).
-            for (i, kept) in untouched.iter().enumerate() {
-                for (total, changed) in totals[i * V..(i + 1) * V].iter_mut().zip(&touched[i * V..(i + 1) * V]) {
+            // (a rover that never ranks here keeps the real aggregate, `untouched`); both
+            // maxima back to zero for the next POI.
+            for (i, kept) in untouched.iter_mut().enumerate() {
+                for (total, changed) in totals[i * V..(i + 1) * V].iter_mut().zip(&mut touched[i * V..(i + 1) * V]) {
                     add_row(total, &M::max(*changed, *kept));
+                    *changed = ZERO;
                 }
+                *kept = ZERO;
             }
         }
     }
