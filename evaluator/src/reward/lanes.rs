@@ -307,10 +307,12 @@ fn score_lanes<M: LaneMath, const NEED: usize, const S: usize, const V: usize>(
     observes.resize(n, 0);
     // Each POI's maxima start at zero: zeroed here once, then by the fold that reads them at
     // the end of each POI (a separate fill per POI was a `memset` call, about 0.8% of a D++
-    // evaluation).
-    untouched.clear();
+    // evaluation). G reads neither.
+    if counterfactuals {
+        untouched.clear();
+        touched.clear();
+    }
     untouched.resize(n, ZERO);
-    touched.clear();
     touched.resize(n * V, ZERO);
     let (untouched, touched) = (&mut untouched[..n], &mut touched[..n * V]);
     let mut g = ZERO;
