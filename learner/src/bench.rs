@@ -176,9 +176,11 @@ pub struct EndToEnd {
     pub teams_per_batch: u32,
     /// Team evaluations per second (D++), all client threads together.
     pub rate: f64,
-    /// This rate over the in-process single-thread rate at the same batch size.
+    /// This rate over the in-process single-thread rate at the same batch size: the median,
+    /// over rounds, of the two rates' ratio in each round (see [`paired_ratio`]).
     pub speedup: f64,
-    /// This rate over the 1-evaluator-process rate at the same batch size (pool modes).
+    /// This rate over the 1-evaluator-process rate at the same batch size (pool modes), as
+    /// `speedup`.
     pub vs_one_process: Option<f64>,
     /// Share of the wall time the learner's threads spent writing batches into shared memory
     /// and copying results out (multi-process modes).
@@ -228,8 +230,16 @@ fn backend_rate(
 }
 
 /// Rounds of the end-to-end measurement: every mode measured once per round, in turn, so a
-/// change in the machine's load reaches every mode alike; rates are medians over rounds.
+/// change in the machine's load reaches every mode alike; rates are medians over rounds, ratios
+/// medians of each round's ratio ([`paired_ratio`]).
 const END_TO_END_ROUNDS: usize = 5;
+
+/// The median over rounds of `a[r] / b[r]`: modes measured one after the other in a round see
+/// nearly the same load on the host, so a load that drifts over the rounds cancels in each
+/// round's ratio (a ratio of the two modes' medians mixes rounds of different load).
+fn paired_ratio(a: &[f64], b: &[f64]) -> f64 {
+    median(a.iter().zip(b).map(|(a, b)| a / b).collect())
+}
 
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
@@ -283,15 +293,14 @@ pub fn end_to_end(
             vs_one_process: None,
             transport_share: None,
         });
-        let one_process = median(rates[1].clone());
         for (k, (processes, _)) in pools.iter().enumerate() {
             let rate = median(rates[1 + k].clone());
             rows.push(EndToEnd {
                 mode: format!("{processes} evaluator process{}", if *processes == 1 { "" } else { "es" }),
                 teams_per_batch: teams,
                 rate,
-                speedup: rate / base,
-                vs_one_process: Some(rate / one_process),
+                speedup: paired_ratio(&rates[1 + k], &rates[0]),
+                vs_one_process: Some(paired_ratio(&rates[1 + k], &rates[1])),
                 transport_share: Some(median(shares[k].clone())),
             });
         }
@@ -317,4 +326,19 @@ pub fn client_rate(service: &str, teams: usize, budget: Duration) -> Result<f64,
         done += teams;
     }
     Ok(done as f64 / start.elapsed().as_secs_f64())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A ratio is taken round by round: a load that halves one mode's rate in a round halves the
+    /// other's in the same round and leaves the ratio, where the medians' ratio would move.
+    #[test]
+    fn ratios_are_medians_of_each_rounds_ratio() {
+        let (a, b) = ([2.0, 6.0, 30.0], [1.0, 2.0, 15.0]);
+        assert_eq!(paired_ratio(&a, &b), 2.0);
+        assert_eq!(median(a.to_vec()) / median(b.to_vec()), 3.0);
+        assert_eq!(paired_ratio(&[4.0, 1.0, 9.0, 3.0], &[2.0, 1.0, 3.0, 1.0]), 2.5);
+    }
 }
