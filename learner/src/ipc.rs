@@ -139,6 +139,9 @@ struct Shared {
     send_ns: AtomicU64,
     receive_ns: AtomicU64,
     sent: AtomicU64,
+    /// This process's id, for the headers (`getpid` is a system call, about 0.7 us on the
+    /// EPYC VM: one per batch otherwise).
+    pid: u32,
 }
 
 impl Shared {
@@ -405,6 +408,7 @@ impl ProcessPool {
             send_ns: AtomicU64::new(0),
             receive_ns: AtomicU64::new(0),
             sent: AtomicU64::new(0),
+            pid: std::process::id(),
         });
         let for_thread = Arc::clone(&shared);
         let dispatcher = std::thread::Builder::new()
@@ -675,7 +679,7 @@ impl PoolSession {
             version: VERSION,
             world_id: self.world_id,
             seed: self.seed,
-            learner_pid: std::process::id(),
+            learner_pid: self.shared.pid,
             reserved: 0,
         };
         sample.write_from_slice(text.as_bytes()).send().map_err(|e| anyhow!("send world: {e:?}"))?;
@@ -753,7 +757,7 @@ impl PoolSession {
             batch_id: id,
             world_id: self.world_id,
             target,
-            learner_pid: std::process::id(),
+            learner_pid: shared.pid,
             team_start: team_start as u32,
             team_count: teams as u32,
             agents_per_team: n as u32,

@@ -115,12 +115,10 @@ pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Ev
     let wake = request_ready.listener_builder().create().map_err(|e| format!("listener: {e:?}"))?;
     let notify = response_ready.notifier_builder().create().map_err(|e| format!("notifier: {e:?}"))?;
     let (n, nw) = (domain.n_rovers(), domain.n_weights());
+    let pid = std::process::id();
     log(&format!(
         "serving `{}` (pid {}): {n} rovers x {nw} weights per team, {} POIs, requirements {:?}, world seed {seed}",
-        names.base,
-        std::process::id(),
-        domain.n_pois,
-        domain.reward.requirements
+        names.base, pid, domain.n_pois, domain.reward.requirements
     ));
     let mut outcomes: Vec<AgentOutcome> = Vec::new();
     let mut last_cleanup = Instant::now();
@@ -142,7 +140,7 @@ pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Ev
                 team_count: h.team_count,
                 agents_per_team: n as u32,
                 weights_per_agent: nw as u32,
-                server_pid: std::process::id(),
+                server_pid: pid,
                 reserved: 0,
             };
             let agents = match verdict {
