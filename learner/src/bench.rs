@@ -182,9 +182,15 @@ pub struct EndToEnd {
     /// This rate over the 1-evaluator-process rate at the same batch size (pool modes), as
     /// `speedup`.
     pub vs_one_process: Option<f64>,
-    /// Share of the wall time the learner's threads spent writing batches into shared memory
-    /// and copying results out (multi-process modes).
+    /// The transport's time over the evaluation time (multi-process modes): what the learner's
+    /// threads spent loaning, sending and announcing batch samples and taking the results in
+    /// and out, over the evaluator processes' time (wall time x processes). The median over
+    /// rounds.
     pub transport_share: Option<f64>,
+    /// As `transport_share`, the time the learner's threads spent writing the teams' weights
+    /// into the samples: a learner's mutation writes them there (the zero-copy path); here
+    /// they are copied from the client's weights, as `Session::evaluate` does.
+    pub write_share: Option<f64>,
 }
 
 /// The world seed of every end-to-end session. Every mode evaluates the same teams in the same
@@ -271,6 +277,7 @@ pub fn end_to_end(
         // Per mode (in-process, then each pool): rates and transport shares, one per round.
         let mut rates = vec![Vec::new(); 1 + pools.len()];
         let mut shares = vec![Vec::new(); pools.len()];
+        let mut writes = vec![Vec::new(); pools.len()];
         for _ in 0..END_TO_END_ROUNDS {
             rates[0].push(backend_rate(&local, &domain, teams_usize, 1, slice)?);
             for (k, (processes, pool)) in pools.iter().enumerate() {
@@ -281,7 +288,11 @@ pub fn end_to_end(
                 let elapsed = wall.elapsed().as_secs_f64();
                 let after = pool.stats();
                 let transport_ns = (after.send_ns - before.send_ns) + (after.receive_ns - before.receive_ns);
-                shares[k].push(transport_ns as f64 / 1e9 / (elapsed * (2 * processes) as f64));
+                // Over the evaluators' time, not the clients': there are two clients per
+                // evaluator, and the waiting ones would dilute the share.
+                let evaluation_s = elapsed * *processes as f64;
+                shares[k].push(transport_ns as f64 / 1e9 / evaluation_s);
+                writes[k].push((after.write_ns - before.write_ns) as f64 / 1e9 / evaluation_s);
             }
         }
         let base = median(rates[0].clone());
@@ -292,6 +303,7 @@ pub fn end_to_end(
             speedup: 1.0,
             vs_one_process: None,
             transport_share: None,
+            write_share: None,
         });
         for (k, (processes, _)) in pools.iter().enumerate() {
             let rate = median(rates[1 + k].clone());
@@ -302,6 +314,7 @@ pub fn end_to_end(
                 speedup: paired_ratio(&rates[1 + k], &rates[0]),
                 vs_one_process: Some(paired_ratio(&rates[1 + k], &rates[1])),
                 transport_share: Some(median(shares[k].clone())),
+                write_share: Some(median(writes[k].clone())),
             });
         }
     }

@@ -78,8 +78,13 @@ impl PoolOptions {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct TransportStats {
     pub batches: u64,
-    /// Nanoseconds trial threads spent loaning, writing and sending batch samples.
+    /// Nanoseconds trial threads spent loaning, addressing and sending batch samples and
+    /// announcing them (not writing their teams: `write_ns`).
     pub send_ns: u64,
+    /// Nanoseconds trial threads spent writing teams into batch samples: the copy of the
+    /// caller's weights, or the caller's `fill` (a learner's mutation, which it would run with
+    /// any backend).
+    pub write_ns: u64,
     /// Nanoseconds trial threads spent taking results in and copying them out.
     pub receive_ns: u64,
 }
@@ -137,6 +142,7 @@ struct Shared {
     next_batch: AtomicU64,
     next_world: AtomicU64,
     send_ns: AtomicU64,
+    write_ns: AtomicU64,
     receive_ns: AtomicU64,
     sent: AtomicU64,
     /// This process's id, for the headers (`getpid` is a system call, about 0.7 us on the
@@ -406,6 +412,7 @@ impl ProcessPool {
             next_batch: AtomicU64::new(1),
             next_world: AtomicU64::new(1),
             send_ns: AtomicU64::new(0),
+            write_ns: AtomicU64::new(0),
             receive_ns: AtomicU64::new(0),
             sent: AtomicU64::new(0),
             pid: std::process::id(),
@@ -451,6 +458,7 @@ impl ProcessPool {
         TransportStats {
             batches: self.shared.sent.load(Ordering::Relaxed),
             send_ns: self.shared.send_ns.load(Ordering::Relaxed),
+            write_ns: self.shared.write_ns.load(Ordering::Relaxed),
             receive_ns: self.shared.receive_ns.load(Ordering::Relaxed),
         }
     }
@@ -766,6 +774,7 @@ impl PoolSession {
             reserved: 0,
         };
         let flag = |f: bool| if f { 1.0 } else { 0.0 };
+        let writing = Instant::now();
         // The teams are written straight into the loaned shared-memory sample.
         let sample = match source {
             Teams::Copy(weights) => {
@@ -796,9 +805,11 @@ impl PoolSession {
                 sample
             }
         };
+        let written = writing.elapsed();
         sample.send().map_err(|e| anyhow!("send batch: {e:?}"))?;
         let _ = shared.wake.notify();
-        shared.send_ns.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        shared.write_ns.fetch_add(written.as_nanos() as u64, Ordering::Relaxed);
+        shared.send_ns.fetch_add(start.elapsed().saturating_sub(written).as_nanos() as u64, Ordering::Relaxed);
         shared.sent.fetch_add(1, Ordering::Relaxed);
         Ok(id)
     }

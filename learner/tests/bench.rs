@@ -45,6 +45,13 @@ fn end_to_end_json_has_every_mode_at_both_batch_sizes() {
         assert!(r["rate"].as_f64().unwrap() > 0.0, "{r}");
         let pool = r["mode"] != "in-process, 1 thread";
         assert_eq!(r["transport_share"].is_number(), pool, "{r}");
+        assert_eq!(r["write_share"].is_number(), pool, "{r}");
+        for share in ["transport_share", "write_share"] {
+            // A share of the evaluators' time: more than nothing, less than all of it.
+            if let Some(s) = r[share].as_f64() {
+                assert!(s > 0.0 && s < 1.0, "{share}: {r}");
+            }
+        }
         assert_eq!(r["vs_one_process"].is_number(), pool, "{r}");
         if r["mode"] == "1 evaluator process" {
             assert_eq!(r["vs_one_process"].as_f64(), Some(1.0));

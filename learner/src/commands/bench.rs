@@ -51,17 +51,28 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
             crate::results::cpu_model()
         )];
         lines.push(format!(
-            "{:26} {:>6} {:>14} {:>14} {:>9} {:>10}",
-            "mode", "teams", "teams/s", "vs in-process", "vs 1 proc", "transport"
+            "{:26} {:>6} {:>14} {:>14} {:>9} {:>10} {:>8}",
+            "mode", "teams", "teams/s", "vs in-process", "vs 1 proc", "transport", "writing"
         ));
+        let percent = |share: Option<f64>| share.map_or("-".to_string(), |s| format!("{:.2}%", 100.0 * s));
         for r in &rows {
-            let share = r.transport_share.map_or("-".to_string(), |s| format!("{:.2}%", 100.0 * s));
             let vs_one = r.vs_one_process.map_or("-".to_string(), |v| format!("{v:.2}x"));
             lines.push(format!(
-                "{:26} {:>6} {:>14.0} {:>13.2}x {:>9} {:>10}",
-                r.mode, r.teams_per_batch, r.rate, r.speedup, vs_one, share
+                "{:26} {:>6} {:>14.0} {:>13.2}x {:>9} {:>10} {:>8}",
+                r.mode,
+                r.teams_per_batch,
+                r.rate,
+                r.speedup,
+                vs_one,
+                percent(r.transport_share),
+                percent(r.write_share)
             ));
         }
+        lines.push(
+            "transport: loaning, sending and announcing batches, taking results in; writing: the teams' weights \
+             written into the samples; both over the evaluators' time (wall x processes)"
+                .into(),
+        );
         return print_line(&lines.join("\n"));
     }
     let report =
