@@ -16,9 +16,10 @@ pub trait Backend: Send + Sync {
     fn name(&self) -> String;
 }
 
-/// Writes teams `first..first + dst.len() / team_len` of a batch into `dst`. It may be called
-/// more than once for the same teams (a batch resent after an evaluator died) and must then
-/// write the same numbers.
+/// Writes teams `first..first + dst.len() / team_len` of a batch into `dst`, every number of
+/// it: `dst` holds whatever the memory held before (an earlier batch's weights), not zeros. It
+/// may be called more than once for the same teams (a batch resent after an evaluator died) and
+/// must then write the same numbers.
 pub type Fill<'a> = dyn FnMut(usize, &mut [f32]) + 'a;
 
 /// Evaluates batches of teams in one world.

@@ -795,8 +795,12 @@ impl PoolSession {
                 unsafe { sample.assume_init() }
             }
             Teams::Fill(fill) => {
-                // `fill` writes through `&mut [f32]`, so the memory is initialised first.
-                let mut sample = sample.write_from_fn(|_| 0.0);
+                // `fill` writes through `&mut [f32]` and overwrites every number (its contract),
+                // so the sample is not zeroed first (145 KB at the standard batch, per batch).
+                // SAFETY: the payload is shared memory the OS mapped: its bytes are initialised
+                // (zero when the segment was created, else what a sample last held), never
+                // uninitialised in Rust's sense, and every bit pattern is a valid `f32`.
+                let mut sample = unsafe { sample.assume_init() };
                 let (dst, flags) = sample.payload_mut().split_at_mut(teams * team_len);
                 fill(team_start, dst);
                 for (d, &f) in flags.iter_mut().zip(failed) {
