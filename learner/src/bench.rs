@@ -253,8 +253,11 @@ fn median(mut values: Vec<f64>) -> f64 {
     if n % 2 == 1 { values[n / 2] } else { (values[n / 2 - 1] + values[n / 2]) / 2.0 }
 }
 
-/// In-process single thread, 1 and 2 evaluator processes, at each batch size; `budget` per
-/// mode and batch size, spread over [`END_TO_END_ROUNDS`] interleaved rounds.
+/// In-process single thread, in-process two threads, 1 and 2 evaluator processes, at each
+/// batch size; `budget` per mode and batch size, spread over [`END_TO_END_ROUNDS`] interleaved
+/// rounds. The two in-process threads (a session each, nothing shared, the OS spreads them
+/// over the cores) measure what the machine's two cores give at that moment: on a shared host
+/// that is often less than twice one, and it is the most the 2-process mode can reach.
 pub fn end_to_end(
     sizes: &[u32],
     budget: Duration,
@@ -274,17 +277,20 @@ pub fn end_to_end(
     let mut rows = Vec::new();
     for &teams in sizes {
         let teams_usize = teams as usize;
-        // Per mode (in-process, then each pool): rates and transport shares, one per round.
-        let mut rates = vec![Vec::new(); 1 + pools.len()];
+        // Per mode (in-process with 1 and 2 threads, then each pool): rates, one per round;
+        // per pool: transport and writing shares, one per round.
+        const LOCAL_MODES: usize = 2;
+        let mut rates = vec![Vec::new(); LOCAL_MODES + pools.len()];
         let mut shares = vec![Vec::new(); pools.len()];
         let mut writes = vec![Vec::new(); pools.len()];
         for _ in 0..END_TO_END_ROUNDS {
             rates[0].push(backend_rate(&local, &domain, teams_usize, 1, slice)?);
+            rates[1].push(backend_rate(&local, &domain, teams_usize, 2, slice)?);
             for (k, (processes, pool)) in pools.iter().enumerate() {
                 let before = pool.stats();
                 let wall = Instant::now();
                 // Two clients per process keep a batch queued while another is evaluated.
-                rates[1 + k].push(backend_rate(pool, &domain, teams_usize, 2 * processes, slice)?);
+                rates[LOCAL_MODES + k].push(backend_rate(pool, &domain, teams_usize, 2 * processes, slice)?);
                 let elapsed = wall.elapsed().as_secs_f64();
                 let after = pool.stats();
                 let transport_ns = (after.send_ns - before.send_ns) + (after.receive_ns - before.receive_ns);
@@ -305,14 +311,23 @@ pub fn end_to_end(
             transport_share: None,
             write_share: None,
         });
+        rows.push(EndToEnd {
+            mode: "in-process, 2 threads".into(),
+            teams_per_batch: teams,
+            rate: median(rates[1].clone()),
+            speedup: paired_ratio(&rates[1], &rates[0]),
+            vs_one_process: None,
+            transport_share: None,
+            write_share: None,
+        });
         for (k, (processes, _)) in pools.iter().enumerate() {
-            let rate = median(rates[1 + k].clone());
+            let rate = median(rates[LOCAL_MODES + k].clone());
             rows.push(EndToEnd {
                 mode: format!("{processes} evaluator process{}", if *processes == 1 { "" } else { "es" }),
                 teams_per_batch: teams,
                 rate,
-                speedup: paired_ratio(&rates[1 + k], &rates[0]),
-                vs_one_process: Some(paired_ratio(&rates[1 + k], &rates[1])),
+                speedup: paired_ratio(&rates[LOCAL_MODES + k], &rates[0]),
+                vs_one_process: Some(paired_ratio(&rates[LOCAL_MODES + k], &rates[LOCAL_MODES])),
                 transport_share: Some(median(shares[k].clone())),
                 write_share: Some(median(writes[k].clone())),
             });

@@ -37,13 +37,14 @@ fn end_to_end_json_has_every_mode_at_both_batch_sizes() {
     let expected: Vec<(String, u64)> = [30u64, 48]
         .into_iter()
         .flat_map(|teams| {
-            ["in-process, 1 thread", "1 evaluator process", "2 evaluator processes"].map(|m| (m.to_string(), teams))
+            ["in-process, 1 thread", "in-process, 2 threads", "1 evaluator process", "2 evaluator processes"]
+                .map(|m| (m.to_string(), teams))
         })
         .collect();
     assert_eq!(modes, expected);
     for r in rows {
         assert!(r["rate"].as_f64().unwrap() > 0.0, "{r}");
-        let pool = r["mode"] != "in-process, 1 thread";
+        let pool = r["mode"].as_str().unwrap().contains("evaluator");
         assert_eq!(r["transport_share"].is_number(), pool, "{r}");
         assert_eq!(r["write_share"].is_number(), pool, "{r}");
         for share in ["transport_share", "write_share"] {
@@ -53,6 +54,9 @@ fn end_to_end_json_has_every_mode_at_both_batch_sizes() {
             }
         }
         assert_eq!(r["vs_one_process"].is_number(), pool, "{r}");
+        if r["mode"] == "in-process, 1 thread" {
+            assert_eq!(r["speedup"].as_f64(), Some(1.0));
+        }
         if r["mode"] == "1 evaluator process" {
             assert_eq!(r["vs_one_process"].as_f64(), Some(1.0));
         }

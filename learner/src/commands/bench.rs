@@ -68,10 +68,14 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
                 percent(r.write_share)
             ));
         }
-        lines.push(
-            "transport: loaning, sending and announcing batches, taking results in; writing: the teams' weights \
-             written into the samples; both over the evaluators' time (wall x processes)"
-                .into(),
+        lines.extend(
+            [
+                "in-process, 2 threads: two independent sessions, what the two cores give now (the most 2 processes \
+                 can reach)",
+                "transport: loaning, sending and announcing batches, taking results in; writing: the teams' weights \
+                 written into the samples; both over the evaluators' time (wall x processes)",
+            ]
+            .map(String::from),
         );
         return print_line(&lines.join("\n"));
     }
