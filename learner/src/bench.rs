@@ -191,6 +191,23 @@ pub struct EndToEnd {
     /// into the samples: a learner's mutation writes them there (the zero-copy path); here
     /// they are copied from the client's weights, as `Session::evaluate` does.
     pub write_share: Option<f64>,
+    /// The learner process's CPU time (user and system, all its threads) over the evaluator
+    /// processes' time (pool modes): the writing and the transport, and what the timers of
+    /// both leave out (blocking waits' system calls, wake-ups, the dispatcher). With as many
+    /// processes as cores it is CPU the evaluators do not get. The median over rounds.
+    pub learner_cpu_share: Option<f64>,
+}
+
+/// CPU time this process has used (user and system, all threads, ended ones included).
+fn process_cpu() -> Duration {
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `usage` is a valid out-pointer; `RUSAGE_SELF` covers the calling process.
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) };
+    if rc != 0 {
+        return Duration::ZERO;
+    }
+    let time = |t: libc::timeval| Duration::new(t.tv_sec as u64, t.tv_usec as u32 * 1000);
+    time(usage.ru_utime) + time(usage.ru_stime)
 }
 
 /// The world seed of every end-to-end session. Every mode evaluates the same teams in the same
@@ -283,15 +300,18 @@ pub fn end_to_end(
         let mut rates = vec![Vec::new(); LOCAL_MODES + pools.len()];
         let mut shares = vec![Vec::new(); pools.len()];
         let mut writes = vec![Vec::new(); pools.len()];
+        let mut learner_cpu = vec![Vec::new(); pools.len()];
         for _ in 0..END_TO_END_ROUNDS {
             rates[0].push(backend_rate(&local, &domain, teams_usize, 1, slice)?);
             rates[1].push(backend_rate(&local, &domain, teams_usize, 2, slice)?);
             for (k, (processes, pool)) in pools.iter().enumerate() {
                 let before = pool.stats();
+                let cpu_before = process_cpu();
                 let wall = Instant::now();
                 // Two clients per process keep a batch queued while another is evaluated.
                 rates[LOCAL_MODES + k].push(backend_rate(pool, &domain, teams_usize, 2 * processes, slice)?);
                 let elapsed = wall.elapsed().as_secs_f64();
+                let cpu = (process_cpu() - cpu_before).as_secs_f64();
                 let after = pool.stats();
                 let transport_ns = (after.send_ns - before.send_ns) + (after.receive_ns - before.receive_ns);
                 // Over the evaluators' time, not the clients': there are two clients per
@@ -299,6 +319,7 @@ pub fn end_to_end(
                 let evaluation_s = elapsed * *processes as f64;
                 shares[k].push(transport_ns as f64 / 1e9 / evaluation_s);
                 writes[k].push((after.write_ns - before.write_ns) as f64 / 1e9 / evaluation_s);
+                learner_cpu[k].push(cpu / evaluation_s);
             }
         }
         let base = median(rates[0].clone());
@@ -310,6 +331,7 @@ pub fn end_to_end(
             vs_one_process: None,
             transport_share: None,
             write_share: None,
+            learner_cpu_share: None,
         });
         rows.push(EndToEnd {
             mode: "in-process, 2 threads".into(),
@@ -319,6 +341,7 @@ pub fn end_to_end(
             vs_one_process: None,
             transport_share: None,
             write_share: None,
+            learner_cpu_share: None,
         });
         for (k, (processes, _)) in pools.iter().enumerate() {
             let rate = median(rates[LOCAL_MODES + k].clone());
@@ -330,6 +353,7 @@ pub fn end_to_end(
                 vs_one_process: Some(paired_ratio(&rates[LOCAL_MODES + k], &rates[LOCAL_MODES])),
                 transport_share: Some(median(shares[k].clone())),
                 write_share: Some(median(writes[k].clone())),
+                learner_cpu_share: Some(median(learner_cpu[k].clone())),
             });
         }
     }

@@ -47,11 +47,19 @@ fn end_to_end_json_has_every_mode_at_both_batch_sizes() {
         let pool = r["mode"].as_str().unwrap().contains("evaluator");
         assert_eq!(r["transport_share"].is_number(), pool, "{r}");
         assert_eq!(r["write_share"].is_number(), pool, "{r}");
+        assert_eq!(r["learner_cpu_share"].is_number(), pool, "{r}");
         for share in ["transport_share", "write_share"] {
             // A share of the evaluators' time: more than nothing, less than all of it.
             if let Some(s) = r[share].as_f64() {
                 assert!(s > 0.0 && s < 1.0, "{share}: {r}");
             }
+        }
+        if let Some(cpu) = r["learner_cpu_share"].as_f64() {
+            // The learner's threads do the timed writing and transport, and more. (The test
+            // build is unoptimised and the machine shared: no upper bound.)
+            let timed = r["transport_share"].as_f64().unwrap() + r["write_share"].as_f64().unwrap();
+            assert!(cpu > 0.0, "{r}");
+            assert!(cpu >= 0.5 * timed, "{r}");
         }
         assert_eq!(r["vs_one_process"].is_number(), pool, "{r}");
         if r["mode"] == "in-process, 1 thread" {

@@ -51,21 +51,22 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
             crate::results::cpu_model()
         )];
         lines.push(format!(
-            "{:26} {:>6} {:>14} {:>14} {:>9} {:>10} {:>8}",
-            "mode", "teams", "teams/s", "vs in-process", "vs 1 proc", "transport", "writing"
+            "{:26} {:>6} {:>14} {:>14} {:>9} {:>10} {:>8} {:>12}",
+            "mode", "teams", "teams/s", "vs in-process", "vs 1 proc", "transport", "writing", "learner CPU"
         ));
         let percent = |share: Option<f64>| share.map_or("-".to_string(), |s| format!("{:.2}%", 100.0 * s));
         for r in &rows {
             let vs_one = r.vs_one_process.map_or("-".to_string(), |v| format!("{v:.2}x"));
             lines.push(format!(
-                "{:26} {:>6} {:>14.0} {:>13.2}x {:>9} {:>10} {:>8}",
+                "{:26} {:>6} {:>14.0} {:>13.2}x {:>9} {:>10} {:>8} {:>12}",
                 r.mode,
                 r.teams_per_batch,
                 r.rate,
                 r.speedup,
                 vs_one,
                 percent(r.transport_share),
-                percent(r.write_share)
+                percent(r.write_share),
+                percent(r.learner_cpu_share)
             ));
         }
         lines.extend(
@@ -73,7 +74,8 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
                 "in-process, 2 threads: two independent sessions, what the two cores give now (the most 2 processes \
                  can reach)",
                 "transport: loaning, sending and announcing batches, taking results in; writing: the teams' weights \
-                 written into the samples; both over the evaluators' time (wall x processes)",
+                 written into the samples; learner CPU: all the learner process's CPU time (both of those, blocking \
+                 waits, wake-ups); each over the evaluators' time (wall x processes)",
             ]
             .map(String::from),
         );
