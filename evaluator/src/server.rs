@@ -175,7 +175,11 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         if announced {
             let _ = wake.try_wait(|_| {});
         } else {
-            stepstone_shared::wire::wait_for_notification(&wake, Duration::from_millis(200));
+            stepstone_shared::wire::wait_for_notification(
+                &wake,
+                Duration::from_millis(200),
+                stepstone_shared::wire::Notifiers::Several,
+            );
         }
         worked = false;
         drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);

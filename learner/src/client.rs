@@ -139,7 +139,11 @@ impl Client {
             if Instant::now() > deadline {
                 bail!("no answer to request {request_id} within {:?}", self.timeout);
             }
-            stepstone_shared::wire::wait_for_notification(&self.wake, Duration::from_millis(50));
+            stepstone_shared::wire::wait_for_notification(
+                &self.wake,
+                Duration::from_millis(50),
+                stepstone_shared::wire::Notifiers::Several,
+            );
         }
     }
 }

@@ -30,8 +30,8 @@ use iceoryx2::prelude::*;
 use stepstone_evaluator::server::{SPAWNED_NICE, process_alive};
 use stepstone_evaluator::{Kernel, Trajectory, World};
 use stepstone_shared::wire::{
-    BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, ResultHeader, ResultKind, SHUTDOWN, ServiceNames, Sizing, VERSION,
-    WireError, WorldHeader,
+    BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, SHUTDOWN, ServiceNames,
+    Sizing, VERSION, WireError, WorldHeader,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -515,7 +515,7 @@ fn dispatch(shared: &Shared, listener: &iceoryx2::port::listener::Listener<Ipc>)
         if shared.lock().shutting_down {
             return;
         }
-        stepstone_shared::wire::wait_for_notification(listener, Duration::from_millis(20));
+        stepstone_shared::wire::wait_for_notification(listener, Duration::from_millis(20), Notifiers::Several);
         if let Err(e) = drain(shared) {
             shared.lock().dispatcher_error = Some(e);
             shared.changed.notify_all();
@@ -909,7 +909,9 @@ impl PoolSession {
                     // (a result another thread drained meanwhile is in `pending` by then); a
                     // lost batch, or a rejection the dispatcher took, is seen at the timeout.
                     drop(state);
-                    stepstone_shared::wire::wait_for_notification(&self.done, Duration::from_millis(20));
+                    // One part (the standard batch): one evaluator notifies, once per wait.
+                    let notifiers = if parts.len() == 1 { Notifiers::One } else { Notifiers::Several };
+                    stepstone_shared::wire::wait_for_notification(&self.done, Duration::from_millis(20), notifiers);
                 }
             }
             if !resend.is_empty() {

@@ -8,8 +8,8 @@ use iceoryx2::prelude::*;
 use stepstone::ipc::{PoolOptions, ProcessPool, files_of};
 use stepstone_evaluator::server::process_alive;
 use stepstone_shared::wire::{
-    BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, ResultHeader, ResultKind, ServiceNames, Sizing, VERSION, WireError,
-    WorldHeader, wait_for_notification,
+    BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, ServiceNames, Sizing, VERSION,
+    WireError, WorldHeader, wait_for_notification,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -437,14 +437,14 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
     let long = Duration::from_secs(20);
     // Nothing sent: the wait lasts its timeout (rounded up to whole milliseconds).
     let start = Instant::now();
-    wait_for_notification(&listener, Duration::from_micros(30_500));
+    wait_for_notification(&listener, Duration::from_micros(30_500), Notifiers::Several);
     let waited = start.elapsed();
     assert!(waited >= Duration::from_millis(31) && waited < long, "waited {waited:?}");
     // A notification sent before the wait: it returns at once and takes it, so the next
     // wait sleeps again.
     notifier.notify().unwrap();
     let start = Instant::now();
-    wait_for_notification(&listener, long);
+    wait_for_notification(&listener, long, Notifiers::Several);
     assert!(start.elapsed() < Duration::from_secs(5));
     assert_eq!(listener.try_wait(|_| {}).unwrap(), 0, "the wait took the notification");
     // The state a drain that races a notifier can leave behind: the listener's shared state
@@ -459,7 +459,7 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
     };
     assert_eq!(taken, 1, "the notification's datagram");
     let start = Instant::now();
-    wait_for_notification(&listener, long);
+    wait_for_notification(&listener, long, Notifiers::Several);
     assert!(start.elapsed() < Duration::from_secs(5), "the wait slept on a notification already recorded");
     // Notifications from another thread during the waits, as fast as it can send them: no
     // wait sleeps through them.
@@ -473,13 +473,37 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
         let slowest = (0..20_000)
             .map(|_| {
                 let start = Instant::now();
-                wait_for_notification(&listener, Duration::from_secs(2));
+                wait_for_notification(&listener, Duration::from_secs(2), Notifiers::Several);
                 start.elapsed()
             })
             .max();
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         assert!(slowest < Some(Duration::from_secs(1)), "a wait slept through notifications: {slowest:?}");
     });
+    let _ = listener.try_wait(|_| {});
+    // With one notifier: a notification ends the wait at once and is taken.
+    notifier.notify().unwrap();
+    let start = Instant::now();
+    wait_for_notification(&listener, long, Notifiers::One);
+    assert!(start.elapsed() < Duration::from_secs(5));
+    assert_eq!(listener.try_wait(|_| {}).unwrap(), 0, "the wait took the notification");
+    // The raced state again: a wait for one notifier does not look for it (that look costs
+    // two system calls on every batch) and lasts its timeout, then clears it, so the next
+    // notification wakes the next wait.
+    notifier.notify().unwrap();
+    // SAFETY: as above.
+    let taken = unsafe {
+        let mut buffer = [0u8; 32];
+        libc::recv(listener.file_descriptor().native_handle(), buffer.as_mut_ptr().cast(), 32, libc::MSG_DONTWAIT)
+    };
+    assert_eq!(taken, 1, "the notification's datagram");
+    let start = Instant::now();
+    wait_for_notification(&listener, Duration::from_millis(40), Notifiers::One);
+    assert!(start.elapsed() >= Duration::from_millis(40), "the wait did not sleep: {:?}", start.elapsed());
+    notifier.notify().unwrap();
+    let start = Instant::now();
+    wait_for_notification(&listener, long, Notifiers::One);
+    assert!(start.elapsed() < Duration::from_secs(5), "the raced state was not cleared");
 }
 
 #[test]

@@ -315,6 +315,18 @@ impl Links {
     }
 }
 
+/// Who may notify the listener while a caller waits: what [`wait_for_notification`] must
+/// guard against.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Notifiers {
+    /// One notification at most is on its way (a session with one batch in flight): a drain
+    /// cannot race two notifiers. Should the race have happened anyway (a notifier stalled
+    /// for a whole batch between its two steps), the wait lasts its timeout, once.
+    One,
+    /// Several notifiers, or several notifications, may overlap.
+    Several,
+}
+
 /// Waits until `listener` has a notification or `timeout` has passed, then takes every
 /// notification waiting (the callers then look at what arrived). The same as iceoryx2's
 /// `timed_wait` followed by `try_wait`, in fewer system calls: `timed_wait` switches the
@@ -325,15 +337,19 @@ impl Links {
 pub fn wait_for_notification<S: iceoryx2::service::Service>(
     listener: &iceoryx2::port::listener::Listener<S>,
     timeout: std::time::Duration,
+    notifiers: Notifiers,
 ) where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {
     // A notifier sends nothing on the socket while the listener's shared state still says
-    // "notified", which a drain racing the notifier can leave behind with the socket empty;
+    // "notified", which a drain racing two notifications can leave behind with the socket
+    // empty (the drain takes the second one's datagram, the first one then marks the state);
     // `timed_wait` returns at once on that state, a `poll` would sleep through the
-    // notifications that follow. The drain resets that state, and the notifications it counts
-    // (they are recorded before anything is sent) mean there is no need to wait.
-    if !matches!(listener.try_wait(|_| {}), Ok(0)) {
+    // notifications that follow, until the timeout. The drain resets that state, and the
+    // notifications it counts (they are recorded before anything is sent) mean there is no
+    // need to wait. With one notification at most on its way no drain races two, and the
+    // drain's two system calls (about 1.5 us here, on every batch) are left out.
+    if notifiers == Notifiers::Several && !matches!(listener.try_wait(|_| {}), Ok(0)) {
         return;
     }
     // SAFETY: the descriptor stays owned by `listener`, which outlives the call; `poll` only

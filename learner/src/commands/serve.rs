@@ -127,7 +127,11 @@ pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Ev
             log("stopping");
             return Ok(());
         }
-        stepstone_shared::wire::wait_for_notification(&wake, Duration::from_millis(200));
+        stepstone_shared::wire::wait_for_notification(
+            &wake,
+            Duration::from_millis(200),
+            stepstone_shared::wire::Notifiers::Several,
+        );
         while let Ok(Some(sample)) = inbox.receive() {
             let h = *sample.user_header();
             let verdict = check(&h, sample.payload(), n, nw);
