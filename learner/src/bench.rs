@@ -200,6 +200,7 @@ pub struct EndToEnd {
 
 /// CPU time this process has used (user and system, all threads, ended ones included).
 fn process_cpu() -> Duration {
+    // SAFETY: `rusage` is plain integers, for which all zeros is a valid value.
     let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
     // SAFETY: `usage` is a valid out-pointer; `RUSAGE_SELF` covers the calling process.
     let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) };
@@ -295,7 +296,7 @@ pub fn end_to_end(
     for &teams in sizes {
         let teams_usize = teams as usize;
         // Per mode (in-process with 1 and 2 threads, then each pool): rates, one per round;
-        // per pool: transport and writing shares, one per round.
+        // per pool: transport, writing and learner CPU shares, one per round.
         const LOCAL_MODES: usize = 2;
         let mut rates = vec![Vec::new(); LOCAL_MODES + pools.len()];
         let mut shares = vec![Vec::new(); pools.len()];
@@ -311,7 +312,8 @@ pub fn end_to_end(
                 // Two clients per process keep a batch queued while another is evaluated.
                 rates[LOCAL_MODES + k].push(backend_rate(pool, &domain, teams_usize, 2 * processes, slice)?);
                 let elapsed = wall.elapsed().as_secs_f64();
-                let cpu = (process_cpu() - cpu_before).as_secs_f64();
+                // Saturating: a failed `getrusage` reads as zero.
+                let cpu = process_cpu().saturating_sub(cpu_before).as_secs_f64();
                 let after = pool.stats();
                 let transport_ns = (after.send_ns - before.send_ns) + (after.receive_ns - before.receive_ns);
                 // Over the evaluators' time, not the clients': there are two clients per
