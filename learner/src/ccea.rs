@@ -58,9 +58,11 @@ pub struct GenerationStats {
     pub mean_c: Option<f64>,
 }
 
-/// The parents of every pool. Offspring are never stored: each child has its own random
-/// stream (generation, pool, child), so it is written wherever it is needed (straight into
-/// the batch being evaluated, the champion team, the next parents) and is the same each time.
+/// The parents of every pool. Each child has its own random stream (generation, pool, child),
+/// so it is the same wherever it is written: straight into the batch being evaluated, the
+/// champion team, the next parents. Children written into the batch are also kept (a copy,
+/// `children`) until the generation ends, so the champion and the next parents take them
+/// from there instead of drawing the mutation again (it is the learner's largest cost).
 #[derive(Clone, Debug)]
 pub struct Population {
     pub n_pools: usize,
@@ -74,6 +76,11 @@ pub struct Population {
     pub rate: f64,
     pub sigma: f64,
     seed: u64,
+    /// `k x n_pools x n_weights`: child `c` of pool `j` of generation `children_of` at
+    /// `(c * n_pools + j) * n_weights`, where `kept` says it was written.
+    children: Vec<f32>,
+    kept: Vec<bool>,
+    children_of: u32,
 }
 
 impl Population {
@@ -89,7 +96,18 @@ impl Population {
                 }
             }
         }
-        Population { n_pools, n_weights, parents, weights, rate, sigma, seed }
+        Population {
+            n_pools,
+            n_weights,
+            parents,
+            children: vec![0.0; weights.len()],
+            kept: vec![false; parents * n_pools],
+            children_of: 0,
+            weights,
+            rate,
+            sigma,
+            seed,
+        }
     }
 
     /// Parent `m` of pool `j`.
@@ -117,6 +135,29 @@ impl Population {
         }
     }
 
+    /// As [`Population::write_member`], the same numbers, with children kept: a child written
+    /// once in `generation` is copied from where it was kept, else drawn and kept.
+    pub fn write_member_kept(&mut self, generation: u32, j: usize, member: usize, dst: &mut [f32]) {
+        let k = self.parents;
+        if member < k {
+            dst.copy_from_slice(self.parent(member, j));
+            return;
+        }
+        if self.children_of != generation {
+            self.kept.fill(false);
+            self.children_of = generation;
+        }
+        let slot = (member - k) * self.n_pools + j;
+        let at = slot * self.n_weights..(slot + 1) * self.n_weights;
+        if self.kept[slot] {
+            dst.copy_from_slice(&self.children[at]);
+        } else {
+            self.write_member(generation, j, member, dst);
+            self.children[at].copy_from_slice(dst);
+            self.kept[slot] = true;
+        }
+    }
+
     /// The teams of a generation: `order[j][m]` is the member of pool `j` in team `m`, each
     /// pool shuffled independently, so every member of every pool plays in exactly one team.
     pub fn form_teams(&self, generation: u32, order: &mut Vec<Vec<usize>>) {
@@ -130,11 +171,11 @@ impl Population {
     }
 
     /// Writes teams `first..` of a generation (`dst` holds whole teams) in team-major order.
-    pub fn write_teams(&self, generation: u32, order: &[Vec<usize>], first: usize, dst: &mut [f32]) {
+    pub fn write_teams(&mut self, generation: u32, order: &[Vec<usize>], first: usize, dst: &mut [f32]) {
         let (n, nw) = (self.n_pools, self.n_weights);
         for (t, team) in dst.chunks_exact_mut(n * nw).enumerate() {
             for (j, slot) in team.chunks_exact_mut(nw).enumerate() {
-                self.write_member(generation, j, order[j][first + t], slot);
+                self.write_member_kept(generation, j, order[j][first + t], slot);
             }
         }
     }
@@ -146,10 +187,12 @@ impl Population {
         for (j, chosen) in survivors.iter().enumerate() {
             for (m, &member) in chosen.iter().enumerate() {
                 let at = (m * n + j) * nw;
-                self.write_member(generation, j, member, &mut next[at..at + nw]);
+                self.write_member_kept(generation, j, member, &mut next[at..at + nw]);
             }
         }
         self.weights = next;
+        // The kept children are the old parents' children.
+        self.kept.fill(false);
     }
 }
 
@@ -257,7 +300,7 @@ impl<'a> Trial<'a> {
         let k = self.population.parents;
         self.population.form_teams(g, &mut self.order);
         {
-            let (population, order) = (&self.population, &self.order);
+            let (population, order) = (&mut self.population, &self.order);
             let mut fill = |first: usize, dst: &mut [f32]| population.write_teams(g, order, first, dst);
             self.session.evaluate_with(2 * k, &mut fill, &self.failed, self.kind, &mut self.outcomes)?;
         }
@@ -275,7 +318,7 @@ impl<'a> Trial<'a> {
         for j in 0..n {
             let fitness = &self.fitness[j];
             let best = (0..2 * k).fold(0, |b, m| if fitness[m] > fitness[b] { m } else { b });
-            self.population.write_member(g, j, best, &mut self.champion[j * nw..(j + 1) * nw]);
+            self.population.write_member_kept(g, j, best, &mut self.champion[j * nw..(j + 1) * nw]);
         }
         self.session.evaluate(&self.champion, &self.failed, RewardKind::G, &mut self.champion_out)?;
         let performance = self.champion_out[0].g as f64;

@@ -128,6 +128,45 @@ fn children_are_written_the_same_every_time() {
 }
 
 #[test]
+fn kept_children_are_the_drawn_ones_and_end_with_their_generation() {
+    let (n, nw, k) = (3, 24, 4);
+    let mut pop = Population::random(3, n, nw, k, 0.5, 1.0);
+    let pure = pop.clone();
+    let drawn = |p: &Population, g: u32, j: usize, member: usize| {
+        let mut w = vec![0.0; nw];
+        p.write_member(g, j, member, &mut w);
+        bits(&w)
+    };
+    // Every member, twice (drawn and kept, then copied), in an order that mixes pools.
+    for _ in 0..2 {
+        for member in (0..2 * k).rev() {
+            for j in 0..n {
+                let mut w = vec![f32::NAN; nw];
+                pop.write_member_kept(0, j, member, &mut w);
+                assert_eq!(bits(&w), drawn(&pure, 0, j, member), "member {member} of pool {j}");
+            }
+        }
+    }
+    // A later generation's children are its own, not the ones kept before.
+    let mut w = vec![0.0; nw];
+    pop.write_member_kept(1, 1, k + 2, &mut w);
+    assert_eq!(bits(&w), drawn(&pure, 1, 1, k + 2));
+    // The next parents: survivors taken from the kept children equal the drawn ones.
+    let survivors: Vec<Vec<usize>> = (0..n).map(|j| vec![k + j, 0, k + 3, 2]).collect();
+    pop.advance(1, &survivors);
+    for (j, chosen) in survivors.iter().enumerate() {
+        for (m, &member) in chosen.iter().enumerate() {
+            assert_eq!(bits(pop.parent(m, j)), drawn(&pure, 1, j, member), "parent {m} of pool {j}");
+        }
+    }
+    // After `advance` the kept children are the old parents': the same generation's child
+    // is drawn from the new parents.
+    pop.write_member_kept(1, 1, k + 2, &mut w);
+    assert_eq!(bits(&w), drawn(&pop, 1, 1, k + 2));
+    assert_ne!(bits(&w), drawn(&pure, 1, 1, k + 2));
+}
+
+#[test]
 fn greedy_selection_keeps_the_fittest_and_epsilon_explores() {
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
     let fitness: Vec<f32> = (0..20).map(|m| m as f32).collect();
