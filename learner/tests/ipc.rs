@@ -424,6 +424,22 @@ fn a_busy_evaluator_keeps_taking_the_samples_of_a_later_publisher() {
     }
 }
 
+/// Leaves the state a drain that races two notifications can leave behind: the listener's
+/// shared state says "notified" and its socket is empty (the datagram is taken here by hand).
+fn raced_notification(
+    notifier: &iceoryx2::port::notifier::Notifier<Ipc>,
+    listener: &iceoryx2::port::listener::Listener<Ipc>,
+) {
+    notifier.notify().unwrap();
+    // SAFETY: the descriptor is the listener's, open for the call; `recv` writes at most 32
+    // bytes into the 32-byte buffer.
+    let taken = unsafe {
+        let mut buffer = [0u8; 32];
+        libc::recv(listener.file_descriptor().native_handle(), buffer.as_mut_ptr().cast(), 32, libc::MSG_DONTWAIT)
+    };
+    assert_eq!(taken, 1, "the notification's datagram");
+}
+
 #[test]
 fn waits_end_on_a_notification_or_at_the_timeout() {
     let service = format!("wait-test-{}", std::process::id());
@@ -450,14 +466,7 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
     // The state a drain that races a notifier can leave behind: the listener's shared state
     // says "notified", its socket is empty (its datagram taken here by hand). Notifiers then
     // send nothing on the socket: the wait must not sleep on it.
-    notifier.notify().unwrap();
-    // SAFETY: the descriptor is the listener's, open for the call; `recv` writes at most 32
-    // bytes into the 32-byte buffer.
-    let taken = unsafe {
-        let mut buffer = [0u8; 32];
-        libc::recv(listener.file_descriptor().native_handle(), buffer.as_mut_ptr().cast(), 32, libc::MSG_DONTWAIT)
-    };
-    assert_eq!(taken, 1, "the notification's datagram");
+    raced_notification(&notifier, &listener);
     let start = Instant::now();
     wait_for_notification(&listener, long, Notifiers::Several);
     assert!(start.elapsed() < Duration::from_secs(5), "the wait slept on a notification already recorded");
@@ -490,13 +499,7 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
     // The raced state again: a wait for one notifier does not look for it (that look costs
     // two system calls on every batch) and lasts its timeout, then clears it, so the next
     // notification wakes the next wait.
-    notifier.notify().unwrap();
-    // SAFETY: as above.
-    let taken = unsafe {
-        let mut buffer = [0u8; 32];
-        libc::recv(listener.file_descriptor().native_handle(), buffer.as_mut_ptr().cast(), 32, libc::MSG_DONTWAIT)
-    };
-    assert_eq!(taken, 1, "the notification's datagram");
+    raced_notification(&notifier, &listener);
     let start = Instant::now();
     wait_for_notification(&listener, Duration::from_millis(40), Notifiers::One);
     assert!(start.elapsed() >= Duration::from_millis(40), "the wait did not sleep: {:?}", start.elapsed());
