@@ -77,10 +77,11 @@ pub struct Population {
     pub sigma: f64,
     seed: u64,
     /// `k x n_pools x n_weights`: child `c` of pool `j` of generation `children_of` at
-    /// `(c * n_pools + j) * n_weights`, where `kept` says it was written.
+    /// `(c * n_pools + j) * n_weights`, where `kept` says it was written. `None` when the
+    /// parents changed since (`advance`): no child kept is theirs.
     children: Vec<f32>,
     kept: Vec<bool>,
-    children_of: u32,
+    children_of: Option<u32>,
 }
 
 impl Population {
@@ -102,7 +103,7 @@ impl Population {
             parents,
             children: vec![0.0; weights.len()],
             kept: vec![false; parents * n_pools],
-            children_of: 0,
+            children_of: None,
             weights,
             rate,
             sigma,
@@ -143,9 +144,9 @@ impl Population {
             dst.copy_from_slice(self.parent(member, j));
             return;
         }
-        if self.children_of != generation {
+        if self.children_of != Some(generation) {
             self.kept.fill(false);
-            self.children_of = generation;
+            self.children_of = Some(generation);
         }
         let slot = (member - k) * self.n_pools + j;
         let at = slot * self.n_weights..(slot + 1) * self.n_weights;
@@ -192,7 +193,7 @@ impl Population {
         }
         self.weights = next;
         // The kept children are the old parents' children.
-        self.kept.fill(false);
+        self.children_of = None;
     }
 }
 

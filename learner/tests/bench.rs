@@ -55,8 +55,10 @@ fn end_to_end_json_has_every_mode_at_both_batch_sizes() {
             }
         }
         if let Some(cpu) = r["learner_cpu_share"].as_f64() {
-            // The learner's threads do the timed writing and transport, and more. (The test
-            // build is unoptimised and the machine shared: no upper bound.)
+            // The learner's threads do the timed writing and transport, and more. The timers
+            // read wall time, which a preempted thread keeps counting and its CPU time does
+            // not: hence only half of it on a shared machine. (The test build is unoptimised
+            // and the machine shared: no upper bound.)
             let timed = r["transport_share"].as_f64().unwrap() + r["write_share"].as_f64().unwrap();
             assert!(cpu > 0.0, "{r}");
             assert!(cpu >= 0.5 * timed, "{r}");
