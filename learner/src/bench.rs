@@ -309,14 +309,15 @@ pub fn end_to_end(
                 let before = pool.stats();
                 let cpu_before = process_cpu();
                 let wall = Instant::now();
-                // Two clients per process keep a batch queued while another is evaluated.
-                rates[LOCAL_MODES + k].push(backend_rate(pool, &domain, teams_usize, 2 * processes, slice)?);
+                // As many clients per process as `stepstone run` has trial threads.
+                let clients = crate::ipc::SESSIONS_PER_PROCESS * processes;
+                rates[LOCAL_MODES + k].push(backend_rate(pool, &domain, teams_usize, clients, slice)?);
                 let elapsed = wall.elapsed().as_secs_f64();
                 // Saturating: a failed `getrusage` reads as zero.
                 let cpu = process_cpu().saturating_sub(cpu_before).as_secs_f64();
                 let after = pool.stats();
                 let transport_ns = (after.send_ns - before.send_ns) + (after.receive_ns - before.receive_ns);
-                // Over the evaluators' time, not the clients': there are two clients per
+                // Over the evaluators' time, not the clients': there are several clients per
                 // evaluator, and the waiting ones would dilute the share.
                 let evaluation_s = elapsed * *processes as f64;
                 shares[k].push(transport_ns as f64 / 1e9 / evaluation_s);

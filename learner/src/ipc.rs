@@ -37,6 +37,14 @@ use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 use crate::eval::{Backend, Fill, Session};
 
+/// Sessions (trial threads in `stepstone run`, clients in the end-to-end bench) that keep one
+/// evaluator process busy: one batch evaluated, two waiting. The waiting ones are the slack a
+/// learner thread has to answer a result with its next batch: its wake-up, the write and the
+/// send. On a KVM guest a learner core that sleeps between batches wakes slowly when the host
+/// is loaded. With one batch waiting, one evaluator process ran dry and reached 0.63-0.78x of
+/// in-process on the AMD host of 2026-12-17; with two waiting, 0.76-0.91x (benches/README).
+pub const SESSIONS_PER_PROCESS: usize = 3;
+
 /// How to run the evaluator processes.
 #[derive(Clone, Debug)]
 pub struct PoolOptions {

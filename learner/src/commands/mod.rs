@@ -115,7 +115,8 @@ impl EvaluationPlan {
             .map_err(|e| Failure::runtime(format!("{e:#}")))?;
         let line = format!("{} evaluator processes on service {}", self.workers, pool.service());
         // Trial threads mostly wait on evaluators: keep several batches in flight per process.
-        Ok(Started { backend: Box::new(pool), threads: (3 * self.workers).max(2), line: Some(line) })
+        let threads = crate::ipc::SESSIONS_PER_PROCESS * self.workers;
+        Ok(Started { backend: Box::new(pool), threads, line: Some(line) })
     }
 }
 
