@@ -42,7 +42,7 @@ use crate::eval::{Backend, Fill, Session};
 /// learner thread has to answer a result with its next batch: its wake-up, the write and the
 /// send. On a KVM guest a learner core that sleeps between batches wakes slowly when the host
 /// is loaded. With one batch waiting, one evaluator process ran dry and reached 0.63-0.78x of
-/// in-process on the AMD host of 2026-12-17; with two waiting, 0.76-0.91x (benches/README).
+/// in-process on the AMD host of 2026-12-17; with two waiting, 0.83-0.98x (benches/README).
 pub const SESSIONS_PER_PROCESS: usize = 3;
 
 /// How to run the evaluator processes.
