@@ -128,8 +128,9 @@ impl Population {
             let index = ((generation as u64) << 32) | (j * k + parent) as u64;
             let mut rng = stream_rng(self.seed, Stream::Mutation, index);
             let normal = Normal::new(0.0f64, self.sigma).expect("validated sigma");
+            let mutated = Below::new(self.rate);
             for w in dst.iter_mut() {
-                if rng.random::<f64>() < self.rate {
+                if mutated.draw(&mut rng) {
                     *w += normal.sample(&mut rng) as f32;
                 }
             }
@@ -194,6 +195,34 @@ impl Population {
         self.weights = next;
         // The kept children are the old parents' children.
         self.children_of = None;
+    }
+}
+
+/// `rng.random::<f64>() < p`, the same answer from the same one `u64`, in integers. rand's
+/// `f64` is `(x >> 11) * 2^-53`, exactly, so it is below `p` when the integer `x >> 11` is
+/// below `p * 2^53` (exact too: a power of two), that is below its ceiling. The compare then
+/// needs no conversion and multiplication, and the branch on it resolves sooner: it is taken
+/// for one weight in ten, at random, so it is often mispredicted.
+#[derive(Clone, Copy, Debug)]
+struct Below {
+    threshold: u64,
+}
+
+impl Below {
+    fn new(p: f64) -> Below {
+        // `as` saturates: 0 for a negative `p` (never below), 2^53 for `p = 1` (always).
+        Below { threshold: (p * (1u64 << 53) as f64).ceil() as u64 }
+    }
+
+    #[inline(always)]
+    fn draw<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> bool {
+        self.of(rng.random::<u64>())
+    }
+
+    /// The answer for the draw `x`.
+    #[inline(always)]
+    fn of(&self, x: u64) -> bool {
+        (x >> 11) < self.threshold
     }
 }
 
@@ -349,5 +378,41 @@ impl<'a> Trial<'a> {
 
     pub fn session(&self) -> &dyn Session {
         self.session.as_ref()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// rand's `f64` of a draw `x`, as `Below` takes it.
+    fn unit(x: u64) -> f64 {
+        (x >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// `Below` answers as `random::<f64>() < p` for the same draw: rand's `f64` is the one
+    /// `Below` assumes (a later rand that made it otherwise fails here), and the integer
+    /// compare agrees with the float one on both sides of every threshold, for thresholds on
+    /// the `2^-53` grid (where a strict compare off by one would show) and off it.
+    #[test]
+    fn below_answers_as_the_float_compare() {
+        let mut rng = stream_rng(7, Stream::Mutation, 1);
+        for _ in 0..1000 {
+            let (mut a, mut b) = (rng.clone(), rng.clone());
+            assert_eq!(a.random::<f64>(), unit(b.random::<u64>()));
+            rng.random::<u64>();
+        }
+        let grid = |k: u64| k as f64 / (1u64 << 53) as f64;
+        let ps = [0.0, 0.1, 0.25, 0.5, 0.9, 1.0 - grid(1), 1.0, 1.5, -0.1, f64::NAN, 1e-300, grid(1), grid(12_345)];
+        for p in ps {
+            let below = Below::new(p);
+            let t = below.threshold;
+            let near = [t.saturating_sub(1), t, t + 1].into_iter().filter(|&m| m < 1 << 53);
+            let xs: Vec<u64> =
+                near.flat_map(|m| [m << 11, m << 11 | 0x7FF]).chain((0..20_000).map(|_| rng.random::<u64>())).collect();
+            for x in xs {
+                assert_eq!(below.of(x), unit(x) < p, "p = {p:e}, x = {x:#x}");
+            }
+        }
     }
 }
