@@ -234,10 +234,12 @@ pub fn select(fitness: &[f32], k: usize, epsilon: f64, rng: &mut impl rand::Rng)
     let mut chosen = Vec::with_capacity(k);
     for _ in 0..k.min(fitness.len()) {
         let pick = if rng.random::<f64>() < 1.0 - epsilon {
-            let mut best = 0;
-            for (r, &m) in remaining.iter().enumerate() {
-                if fitness[m] > fitness[remaining[best]] {
-                    best = r;
+            // The best fitness so far kept beside its index (not loaded again through
+            // `remaining` for every compare): the same picks, ties and NaNs included.
+            let (mut best, mut best_fitness) = (0, fitness[remaining[0]]);
+            for (r, &m) in remaining.iter().enumerate().skip(1) {
+                if fitness[m] > best_fitness {
+                    (best, best_fitness) = (r, fitness[m]);
                 }
             }
             best
