@@ -71,9 +71,11 @@ pub fn process_alive(pid: u32) -> bool {
     }
 }
 
-#[allow(clippy::print_stderr)]
+/// A log line on stderr; one that cannot be written (the learner's stderr, which the
+/// evaluator shares, closed) is dropped: `eprintln!` would panic, and the evaluator stop.
 fn log(message: &str) {
-    eprintln!("stepstone-evaluator[{}]: {message}", std::process::id());
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "stepstone-evaluator[{}]: {message}", std::process::id());
 }
 
 /// Serves until told to stop, until the learner is gone, or until SIGINT/SIGTERM.

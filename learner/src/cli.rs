@@ -106,7 +106,7 @@ pub struct ServeArgs {
     /// The world seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Evaluator processes [default: one per available CPU].
+    /// Evaluator processes, at most 4 [default: one per available CPU, at most 4].
     #[arg(long)]
     pub workers: Option<usize>,
     /// The service name clients connect to.
@@ -220,7 +220,8 @@ pub struct RunArgs {
 /// How trials are evaluated (shared by `run` and `sweep`).
 #[derive(Debug, clap::Args)]
 pub struct EvaluationArgs {
-    /// Evaluator processes (threads with --in-process) [default: one per available CPU].
+    /// Evaluator processes, at most 4 (threads with --in-process, any number) [default: one
+    /// per available CPU, at most 4 processes].
     #[arg(long)]
     pub workers: Option<usize>,
     /// Evaluate inside this process (rayon threads), with no evaluator processes.

@@ -36,6 +36,7 @@ use stepstone_shared::wire::{
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 use crate::eval::{Backend, Fill, Session};
+use crate::output::log_line;
 
 /// Sessions (trial threads in `stepstone run`, clients in the end-to-end bench) that keep one
 /// evaluator process busy: one batch evaluated, two waiting. The waiting ones are the slack a
@@ -44,6 +45,15 @@ use crate::eval::{Backend, Fill, Session};
 /// is loaded. With one batch waiting, one evaluator process ran dry and reached 0.63-0.78x of
 /// in-process on the AMD host of 2026-12-17; with two waiting, 0.83-0.98x (benches/README).
 pub const SESSIONS_PER_PROCESS: usize = 3;
+
+/// Evaluator processes when `--workers` is not given, on a machine with `cpus` CPUs: one per
+/// CPU, at most the services' [`Sizing::max_evaluators`] (their shared memory grows with the
+/// square of the evaluators: every evaluator's queue holds every batch, see
+/// `Sizing::batch_segment_bytes`). More than that is a clear error at start-up; a default
+/// must not be one.
+pub fn default_processes(cpus: usize) -> usize {
+    cpus.clamp(1, DEFAULT_SIZING.max_evaluators)
+}
 
 /// How to run the evaluator processes.
 #[derive(Clone, Debug)]
@@ -605,7 +615,6 @@ fn lose_evaluator(state: &mut State, pid: u32) {
     state.in_flight = state.in_flight.saturating_sub(lost);
 }
 
-#[allow(clippy::print_stderr)]
 fn check_liveness(shared: &Shared) {
     let mut state = shared.lock();
     let mut respawn = Vec::new();
@@ -617,7 +626,7 @@ fn check_liveness(shared: &Shared) {
     let dead: Vec<u32> = state.evaluators.keys().copied().filter(|&pid| !process_alive(pid)).collect();
     let mut changed = !dead.is_empty();
     for pid in dead {
-        eprintln!("stepstone: evaluator {pid} died; its batches go to the others");
+        log_line(&format!("stepstone: evaluator {pid} died; its batches go to the others"));
         lose_evaluator(&mut state, pid);
     }
     for (pid, core, status) in respawn {
@@ -625,10 +634,10 @@ fn check_liveness(shared: &Shared) {
         state.children.retain(|(c, _)| c.id() != pid);
         changed = true;
         if shared.options.respawn && !state.shutting_down {
-            eprintln!("stepstone: evaluator {pid} exited ({status}); starting another");
+            log_line(&format!("stepstone: evaluator {pid} exited ({status}); starting another"));
             match spawn(&shared.options, &shared.names, core) {
                 Ok(child) => state.children.push((child, core)),
-                Err(e) => eprintln!("stepstone: cannot respawn an evaluator: {e:#}"),
+                Err(e) => log_line(&format!("stepstone: cannot respawn an evaluator: {e:#}")),
             }
         }
     }

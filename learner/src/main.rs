@@ -25,10 +25,7 @@ fn main() {
         }
     };
     if let Err(failure) = result {
-        #[allow(clippy::print_stderr)]
-        {
-            eprintln!("stepstone: error: {failure}");
-        }
+        stepstone::output::log_line(&format!("stepstone: error: {failure}"));
         std::process::exit(failure.exit_code());
     }
 }

@@ -180,3 +180,37 @@ fn bad_experiments_fail_with_exit_2_before_any_work() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("sub"));
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+/// A run whose stderr is closed (a pipe into `head` that has exited) finishes and writes its
+/// results: a log line that cannot be written is dropped, not a panic. The same through two
+/// evaluator processes, which share the learner's stderr.
+#[test]
+fn a_closed_stderr_does_not_stop_a_run() {
+    let base = temp("closed-stderr");
+    for (name, mode) in [("in-process", &["--in-process"][..]), ("pool", &["--workers", "2"][..])] {
+        let out = base.join(name);
+        let out_arg = out.to_str().unwrap();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+            .args(["run", "fig5.3", "--trials", "1", "--generations", "30", "--no-plots", "--out", out_arg])
+            .args(mode)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // The read end closed before the first line: every write to stderr fails.
+        drop(child.stderr.take());
+        let status = child.wait().unwrap();
+        assert!(status.success(), "{name}: {status}");
+        assert!(read(&out, "curves.csv").lines().count() > 1, "{name}: no curves");
+        assert!(read(&out, "README.md").contains("fig5.3"), "{name}");
+    }
+    // A failure still exits with its own code (an unknown preset: input, 2), not a panic's 101.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+        .args(["run", "no-such-preset"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stderr.take());
+    assert_eq!(child.wait().unwrap().code(), Some(2));
+    let _ = std::fs::remove_dir_all(&base);
+}

@@ -63,8 +63,9 @@ fn main() {
     }
 }
 
-#[allow(clippy::print_stderr)]
 fn fail(code: i32, message: &str) -> ! {
-    eprintln!("stepstone-evaluator: error: {message}");
+    use std::io::Write;
+    // Not `eprintln!`: with stderr closed it would panic, and exit 101 in place of `code`.
+    let _ = writeln!(std::io::stderr().lock(), "stepstone-evaluator: error: {message}");
     std::process::exit(code)
 }

@@ -77,13 +77,22 @@ pub fn evaluate(args: &crate::cli::EvaluateArgs) -> Result<(), Failure> {
     crate::output::print_line(&serde_json::to_string(&rows).map_err(|e| Failure::runtime(e.to_string()))?)
 }
 
+/// The CPUs this process may use.
+fn cpus() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// Evaluation arguments, checked before any work starts.
 #[derive(Clone, Copy, Debug)]
 pub struct EvaluationPlan {
+    /// Evaluator processes, or threads with `--in-process`: `--workers`, else one per CPU
+    /// (for processes at most [`crate::ipc::default_processes`]).
     pub workers: usize,
     pub kernel: Kernel,
     pub in_process: bool,
     pub pin: bool,
+    /// `--workers` was given (else `workers` is the CPU count).
+    pub workers_given: bool,
 }
 
 impl EvaluationPlan {
@@ -92,11 +101,17 @@ impl EvaluationPlan {
             return Err(Failure::input("--workers: must be at least 1"));
         }
         Ok(EvaluationPlan {
-            workers: args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            workers: args.workers.unwrap_or_else(cpus),
             kernel: kernel_arg(args.kernel.as_deref())?,
             in_process: args.in_process,
             pin: !args.no_pin,
+            workers_given: args.workers.is_some(),
         })
+    }
+
+    /// The evaluator processes a pool of this plan starts.
+    pub fn processes(&self) -> usize {
+        if self.workers_given { self.workers } else { crate::ipc::default_processes(self.workers) }
     }
 
     /// Starts the backend: in-process (`parallel_teams` splits batches over threads), or a
@@ -104,27 +119,62 @@ impl EvaluationPlan {
     pub fn start(&self, in_process: bool, parallel_teams: bool, service: Option<String>) -> Result<Started, Failure> {
         if self.in_process || in_process {
             let backend = crate::eval::InProcess { parallel_teams, kernel: self.kernel };
-            return Ok(Started { backend: Box::new(backend), threads: self.workers, line: None });
+            return Ok(Started {
+                backend: Box::new(backend),
+                workers: self.workers,
+                threads: self.workers,
+                line: None,
+            });
         }
-        let mut options = crate::ipc::PoolOptions::new(self.workers);
+        let processes = self.processes();
+        let mut options = crate::ipc::PoolOptions::new(processes);
         options.pin = self.pin;
         options.service = service;
         options.kernel = self.kernel;
         let pool = crate::ipc::ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-        pool.wait_for_evaluators(self.workers, std::time::Duration::from_secs(20))
+        pool.wait_for_evaluators(processes, std::time::Duration::from_secs(20))
             .map_err(|e| Failure::runtime(format!("{e:#}")))?;
-        let line = format!("{} evaluator processes on service {}", self.workers, pool.service());
+        let capped = if processes < self.workers {
+            format!(" (one per CPU, at most {processes}: the services are sized for {processes})")
+        } else {
+            String::new()
+        };
+        let line = format!("{processes} evaluator processes{capped} on service {}", pool.service());
         // Trial threads mostly wait on evaluators: keep several batches in flight per process.
-        let threads = crate::ipc::SESSIONS_PER_PROCESS * self.workers;
-        Ok(Started { backend: Box::new(pool), threads, line: Some(line) })
+        let threads = crate::ipc::SESSIONS_PER_PROCESS * processes;
+        Ok(Started { backend: Box::new(pool), workers: processes, threads, line: Some(line) })
     }
 }
 
 /// A started evaluation backend.
 pub struct Started {
     pub backend: Box<dyn crate::eval::Backend>,
+    /// Evaluator processes, or in-process threads.
+    pub workers: usize,
     /// Trial threads that keep it busy.
     pub threads: usize,
     /// What to log about it.
     pub line: Option<String>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plan(workers: usize, workers_given: bool) -> EvaluationPlan {
+        EvaluationPlan { workers, kernel: Kernel::Portable, in_process: false, pin: true, workers_given }
+    }
+
+    /// Without `--workers` a pool takes one process per CPU up to what the services are sized
+    /// for, so the default run starts on a machine of any size (on 16 CPUs it asked for 16
+    /// and stopped: at most 4); `--workers` is taken as given, and checked by the pool.
+    #[test]
+    fn default_processes_fit_the_services() {
+        let max = stepstone_shared::wire::DEFAULT_SIZING.max_evaluators;
+        assert_eq!(plan(16, false).processes(), max);
+        assert_eq!(plan(2, false).processes(), 2);
+        assert_eq!(plan(1, false).processes(), 1);
+        assert_eq!(plan(16, true).processes(), 16);
+        assert_eq!(crate::ipc::default_processes(0), 1);
+    }
 }

@@ -32,7 +32,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     let log = Log::new(units, &experiment.name);
     // The stateless domain has no rollouts to hand out: it always runs in-process.
     let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
-    let super::Started { backend, threads: trial_threads, line } =
+    let super::Started { backend, workers, threads: trial_threads, line } =
         plan.start(stateless, units < plan.workers, args.service.clone())?;
     if let Some(line) = line {
         log.line(&format!("{}: {line}", experiment.name));
@@ -44,7 +44,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         experiment.rewards.len(),
         experiment.variants.len(),
         experiment.trials,
-        plan.workers,
+        workers,
         dir.display()
     ));
     let outcome = runner::run(&experiment, backend.as_ref(), trial_threads, &stop, &|done, planned, unit| {
@@ -244,11 +244,10 @@ impl Log {
         Log { bar, start: Instant::now(), name: name.to_string() }
     }
 
-    #[allow(clippy::print_stderr)]
     pub(crate) fn line(&self, message: &str) {
         match &self.bar {
             Some(bar) => bar.println(message),
-            None => eprintln!("{message}"),
+            None => crate::output::log_line(message),
         }
     }
 

@@ -20,9 +20,8 @@ pub const QUEUE: usize = 64;
 /// Largest request in teams.
 pub const MAX_TEAMS: usize = 100_000;
 
-#[allow(clippy::print_stderr)]
 fn log(message: &str) {
-    eprintln!("stepstone serve: {message}");
+    crate::output::log_line(&format!("stepstone serve: {message}"));
 }
 
 pub fn run(args: &ServeArgs) -> Result<(), Failure> {
@@ -31,7 +30,7 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     if args.workers == Some(0) {
         return Err(Failure::input("--workers: must be at least 1"));
     }
-    let workers = args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let workers = args.workers.unwrap_or_else(|| crate::ipc::default_processes(super::cpus()));
     let mut options = PoolOptions::new(workers);
     options.pin = !args.no_pin;
     let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;

@@ -66,7 +66,7 @@ fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     }
     let stop = Arc::new(AtomicBool::new(false));
     install_interrupt_handler(Arc::clone(&stop));
-    let super::Started { backend, threads, line } = plan.start(false, false, None)?;
+    let super::Started { backend, threads, line, .. } = plan.start(false, false, None)?;
     if let Some(line) = line {
         log.line(&format!("{}: {line}", sweep.file.name));
     }
