@@ -82,17 +82,22 @@ fn cpus() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
+/// The evaluator processes of a pool: `--workers`, else [`crate::ipc::default_processes`]
+/// for this machine's CPUs.
+pub(crate) fn processes_arg(workers: Option<usize>) -> usize {
+    workers.unwrap_or_else(|| crate::ipc::default_processes(cpus()))
+}
+
 /// Evaluation arguments, checked before any work starts.
 #[derive(Clone, Copy, Debug)]
 pub struct EvaluationPlan {
-    /// Evaluator processes, or threads with `--in-process`: `--workers`, else one per CPU
-    /// (for processes at most [`crate::ipc::default_processes`]).
+    /// Threads with `--in-process`: `--workers`, else one per CPU.
     pub workers: usize,
+    /// Evaluator processes otherwise ([`processes_arg`]).
+    pub processes: usize,
     pub kernel: Kernel,
     pub in_process: bool,
     pub pin: bool,
-    /// `--workers` was given (else `workers` is the CPU count).
-    pub workers_given: bool,
 }
 
 impl EvaluationPlan {
@@ -102,16 +107,11 @@ impl EvaluationPlan {
         }
         Ok(EvaluationPlan {
             workers: args.workers.unwrap_or_else(cpus),
+            processes: processes_arg(args.workers),
             kernel: kernel_arg(args.kernel.as_deref())?,
             in_process: args.in_process,
             pin: !args.no_pin,
-            workers_given: args.workers.is_some(),
         })
-    }
-
-    /// The evaluator processes a pool of this plan starts.
-    pub fn processes(&self) -> usize {
-        if self.workers_given { self.workers } else { crate::ipc::default_processes(self.workers) }
     }
 
     /// Starts the backend: in-process (`parallel_teams` splits batches over threads), or a
@@ -126,7 +126,7 @@ impl EvaluationPlan {
                 line: None,
             });
         }
-        let processes = self.processes();
+        let processes = self.processes;
         let mut options = crate::ipc::PoolOptions::new(processes);
         options.pin = self.pin;
         options.service = service;
@@ -161,20 +161,17 @@ pub struct Started {
 mod tests {
     use super::*;
 
-    fn plan(workers: usize, workers_given: bool) -> EvaluationPlan {
-        EvaluationPlan { workers, kernel: Kernel::Portable, in_process: false, pin: true, workers_given }
-    }
-
     /// Without `--workers` a pool takes one process per CPU up to what the services are sized
     /// for, so the default run starts on a machine of any size (on 16 CPUs it asked for 16
     /// and stopped: at most 4); `--workers` is taken as given, and checked by the pool.
     #[test]
     fn default_processes_fit_the_services() {
         let max = stepstone_shared::wire::DEFAULT_SIZING.max_evaluators;
-        assert_eq!(plan(16, false).processes(), max);
-        assert_eq!(plan(2, false).processes(), 2);
-        assert_eq!(plan(1, false).processes(), 1);
-        assert_eq!(plan(16, true).processes(), 16);
+        assert_eq!(crate::ipc::default_processes(16), max);
+        assert_eq!(crate::ipc::default_processes(2), 2);
+        assert_eq!(crate::ipc::default_processes(1), 1);
         assert_eq!(crate::ipc::default_processes(0), 1);
+        assert!(processes_arg(None) <= max);
+        assert_eq!(processes_arg(Some(16)), 16);
     }
 }

@@ -30,7 +30,7 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     if args.workers == Some(0) {
         return Err(Failure::input("--workers: must be at least 1"));
     }
-    let workers = args.workers.unwrap_or_else(|| crate::ipc::default_processes(super::cpus()));
+    let workers = super::processes_arg(args.workers);
     let mut options = PoolOptions::new(workers);
     options.pin = !args.no_pin;
     let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
