@@ -1,8 +1,9 @@
 //! The evaluator process's loop: receive worlds and batches over iceoryx2, evaluate the
 //! batches addressed to this process, write the outcomes straight into loaned result samples.
 //!
-//! Idle, it blocks on the `batch-ready` event (with a short timeout to notice a dead
-//! learner); it never spins. A malformed sample gets an error result and a log line naming
+//! Batches come to its own inbox (`batches-<pid>`, see `stepstone_shared::wire`). Idle, it
+//! blocks on its `batch-ready-<pid>` event (with a short timeout to notice a dead learner);
+//! it never spins. A malformed sample gets an error result and a log line naming
 //! the batch, and the loop goes on.
 
 use std::collections::HashMap;
@@ -94,7 +95,10 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
     let config = names.config()?;
     let node = NodeBuilder::new().config(&config).create::<Ipc>().map_err(|e| format!("node: {e:?}"))?;
     let links = Links::open(&node, &names, &options.sizing)?;
-    let batches = links.batches.subscriber_builder().create().map_err(|e| format!("batch subscriber: {e:?}"))?;
+    let me = std::process::id();
+    // This evaluator's own inbox, ready before the hello that tells the learner of it.
+    let inbox = Links::inbox(&node, &names, &options.sizing, me)?;
+    let batches = inbox.batches.subscriber_builder().create().map_err(|e| format!("batch subscriber: {e:?}"))?;
     let worlds = links.worlds.subscriber_builder().create().map_err(|e| format!("world subscriber: {e:?}"))?;
     let results = links
         .results
@@ -103,9 +107,8 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         .max_loaned_samples(2)
         .create()
         .map_err(|e| format!("result publisher: {e:?}"))?;
-    let wake = links.batch_ready.listener_builder().create().map_err(|e| format!("listener: {e:?}"))?;
+    let wake = inbox.ready.listener_builder().create().map_err(|e| format!("listener: {e:?}"))?;
     let notify = links.result_ready.notifier_builder().create().map_err(|e| format!("notifier: {e:?}"))?;
-    let me = std::process::id();
     // Outcomes are evaluated straight into the loaned result sample: a result sample of `len`
     // outcomes that `fill` writes; if `fill` rejects the batch, the sample goes back to the
     // pool unsent and the rejection is returned.
@@ -160,7 +163,6 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
     let mut last_hello = Instant::now();
     let mut worked = false;
     let mut failed: Vec<bool> = Vec::new();
-    let mut held = std::collections::VecDeque::new();
     'serve: loop {
         if node.wait(Duration::ZERO).is_err() {
             break;
@@ -185,20 +187,13 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         }
         worked = false;
         drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
-        loop {
-            // Every sample waiting, from every publisher: others' dropped at once, ours held
-            // (up to the borrow limit per publisher), then the oldest evaluated. A subscriber
-            // takes from its first publisher while that one has samples: evaluating each as
-            // it came, a later publisher's queue could fill behind it with samples for the
-            // other evaluators, and block their sender.
-            while let Ok(Some(sample)) = batches.receive() {
-                let h = sample.user_header();
-                if h.target == me || h.target == 0 {
-                    held.push_back(sample);
-                }
-            }
-            let Some(sample) = held.pop_front() else { break };
+        // The inbox's samples in the order they came: only the learner's publisher writes
+        // here, and every sample is for this evaluator (one that names another is dropped).
+        while let Ok(Some(sample)) = batches.receive() {
             let h = *sample.user_header();
+            if h.target != me && h.target != 0 {
+                continue;
+            }
             if h.magic == MAGIC && h.reward_kind == SHUTDOWN {
                 break 'serve;
             }

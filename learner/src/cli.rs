@@ -106,7 +106,7 @@ pub struct ServeArgs {
     /// The world seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Evaluator processes, at most 4 [default: one per available CPU, at most 4].
+    /// Evaluator processes, at most 64 [default: one per available CPU, at most 64].
     #[arg(long)]
     pub workers: Option<usize>,
     /// The service name clients connect to.
@@ -220,8 +220,8 @@ pub struct RunArgs {
 /// How trials are evaluated (shared by `run` and `sweep`).
 #[derive(Debug, clap::Args)]
 pub struct EvaluationArgs {
-    /// Evaluator processes, at most 4 (threads with --in-process, any number) [default: one
-    /// per available CPU, at most 4 processes].
+    /// Evaluator processes, at most 64 (threads with --in-process, any number) [default: one
+    /// per available CPU, at most 64 processes].
     #[arg(long)]
     pub workers: Option<usize>,
     /// Evaluate inside this process (rayon threads), with no evaluator processes.

@@ -1,10 +1,11 @@
 //! Evaluation in evaluator processes over iceoryx2 shared memory: the multi-process
 //! [`Backend`].
 //!
-//! Trial threads loan batch samples and copy their team block into shared memory, name a
-//! target evaluator (the least loaded, the one pinned to the thread's core counted one batch
-//! lighter), take the sample from the publisher of the target's core (one per pinned core,
-//! so a core's samples stay in its cache), and wait on their session's own event service,
+//! Trial threads name a target evaluator (the least loaded, the one pinned to the thread's
+//! core counted one batch lighter), loan a sample from the publisher of that evaluator's own
+//! inbox (opened when its hello arrives; the samples it returned come back to that
+//! publisher, so they stay in its core's cache), write their team block into it, and wait on
+//! their session's own event service,
 //! which evaluators notify after each of that session's outcomes: the woken thread takes the
 //! results waiting itself (`drain`), with no hand-over through another thread. A dispatcher
 //! thread blocks on the `result-ready` event (hellos, byes, rejections),
@@ -30,8 +31,8 @@ use iceoryx2::prelude::*;
 use stepstone_evaluator::server::{SPAWNED_NICE, process_alive};
 use stepstone_evaluator::{Kernel, Trajectory, World};
 use stepstone_shared::wire::{
-    BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, SHUTDOWN, ServiceNames,
-    Sizing, VERSION, WireError, WorldHeader,
+    BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, MAX_WORLD_BYTES, Notifiers, ResultHeader, ResultKind,
+    SHUTDOWN, ServiceNames, Sizing, VERSION, WORLD_LOANS, WireError, WorldHeader,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -47,10 +48,9 @@ use crate::output::log_line;
 pub const SESSIONS_PER_PROCESS: usize = 3;
 
 /// Evaluator processes when `--workers` is not given, on a machine with `cpus` CPUs: one per
-/// CPU, at most the services' [`Sizing::max_evaluators`] (their shared memory grows with the
-/// square of the evaluators: every evaluator's queue holds every batch, see
-/// `Sizing::batch_segment_bytes`). More than that is a clear error at start-up; a default
-/// must not be one.
+/// CPU, at most the services' [`Sizing::max_evaluators`] (the ports of the shared services;
+/// the shared memory grows by [`Sizing::evaluator_bytes`] per evaluator). More than that is a
+/// clear error at start-up; a default must not be one.
 pub fn default_processes(cpus: usize) -> usize {
     cpus.clamp(1, DEFAULT_SIZING.max_evaluators)
 }
@@ -126,12 +126,24 @@ enum Pending {
     Failed(WireError),
 }
 
-#[derive(Debug, Default)]
+/// An attached evaluator: its inbox's ports on the learner's side.
+struct Outbox {
+    publisher: Publisher<Ipc, [f32], BatchHeader>,
+    wake: Notifier<Ipc>,
+    _inbox: Inbox,
+}
+
+/// An evaluator the learner knows: its batches in flight and its inbox.
+struct Attached {
+    load: usize,
+    outbox: Arc<Outbox>,
+}
+
+#[derive(Default)]
 struct State {
-    /// Attached evaluators by process id, with their batches in flight.
-    evaluators: BTreeMap<u32, usize>,
+    /// Attached evaluators by process id.
+    evaluators: BTreeMap<u32, Attached>,
     pending: HashMap<u64, Pending>,
-    in_flight: usize,
     children: Vec<(Child, Option<usize>)>,
     shutting_down: bool,
     dispatcher_error: Option<String>,
@@ -142,14 +154,7 @@ struct State {
 struct Shared {
     node: Node<Ipc>,
     _links: Links,
-    /// One batch publisher per core evaluators are pinned to (`batch_cores`, in order; the
-    /// first also for unpinned and hand-started evaluators). A publisher's samples come back
-    /// to it once read and it loans the last one returned first, so a core's evaluator reads
-    /// samples whose lines were last in that core's cache (see `submit`).
-    batches: Vec<Publisher<Ipc, [f32], BatchHeader>>,
-    batch_cores: Vec<usize>,
     worlds: Publisher<Ipc, [u8], WorldHeader>,
-    wake: Notifier<Ipc>,
     /// The results, drained by whichever thread wakes first: a session's thread for its own
     /// outcomes, the dispatcher for the rest (see [`drain`]).
     results: Mutex<Subscriber<Ipc, [AgentOutcome], ResultHeader>>,
@@ -367,11 +372,8 @@ impl ProcessPool {
         let spawn_cores: Vec<Option<usize>> = (0..options.processes)
             .map(|k| options.pin.then(|| cores.get(k % cores.len().max(1)).copied()).flatten())
             .collect();
-        let mut batch_cores: Vec<usize> = spawn_cores.iter().flatten().copied().collect();
-        batch_cores.sort_unstable();
-        batch_cores.dedup();
-        let publishers = batch_cores.len().max(1);
-        let need = options.sizing.total_bytes() + (publishers as u64 - 1) * options.sizing.batch_segment_bytes();
+        // The spawned evaluators, or one started by hand.
+        let need = options.sizing.total_bytes(options.processes.max(1));
         if let Some(free) = shm_free_bytes()
             && free < need
         {
@@ -387,27 +389,14 @@ impl ProcessPool {
         let config = names.config().map_err(|e| anyhow!(e))?;
         let node = NodeBuilder::new().config(&config).create::<Ipc>().map_err(|e| anyhow!("iceoryx2 node: {e:?}"))?;
         let links = Links::open(&node, &names, &options.sizing).map_err(|e| anyhow!(e))?;
-        let batches = (0..publishers)
-            .map(|_| {
-                links
-                    .batches
-                    .publisher_builder()
-                    .initial_max_slice_len(options.sizing.max_batch_floats)
-                    .max_loaned_samples(options.sizing.queue)
-                    .create()
-                    .map_err(|e| anyhow!("batch publisher: {e:?}"))
-            })
-            .collect::<anyhow::Result<Vec<_>>>()?;
         let worlds = links
             .worlds
             .publisher_builder()
-            .initial_max_slice_len(65_536)
+            .initial_max_slice_len(MAX_WORLD_BYTES)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            // Every trial thread may (re)publish its world at once after an evaluator died.
-            .max_loaned_samples(options.sizing.queue)
+            .max_loaned_samples(WORLD_LOANS)
             .create()
             .map_err(|e| anyhow!("world publisher: {e:?}"))?;
-        let wake = links.batch_ready.notifier_builder().create().map_err(|e| anyhow!("notifier: {e:?}"))?;
         let results: Subscriber<Ipc, [AgentOutcome], ResultHeader> =
             links.results.subscriber_builder().create().map_err(|e| anyhow!("result subscriber: {e:?}"))?;
         let listener = links.result_ready.listener_builder().create().map_err(|e| anyhow!("listener: {e:?}"))?;
@@ -418,10 +407,7 @@ impl ProcessPool {
         let shared = Arc::new(Shared {
             node,
             _links: links,
-            batches,
-            batch_cores,
             worlds,
-            wake,
             results: Mutex::new(results),
             state: Mutex::new(State { children, ..State::default() }),
             changed: Condvar::new(),
@@ -492,12 +478,15 @@ impl Drop for ProcessPool {
         self.shared.lock().shutting_down = true;
         self.shared.changed.notify_all();
         // Tell every evaluator to leave, then make sure the ones we spawned did.
-        // Every evaluator subscribes to every publisher: the first one tells them all.
-        if let Ok(mut sample) = self.shared.batches[0].loan_slice_uninit(0) {
-            *sample.user_header_mut() =
-                BatchHeader { magic: MAGIC, version: VERSION, reward_kind: SHUTDOWN, ..Default::default() };
-            let _ = sample.write_from_fn(|_| 0.0).send();
-            let _ = self.shared.wake.notify();
+        let outboxes: Vec<Arc<Outbox>> =
+            self.shared.lock().evaluators.values().map(|e| Arc::clone(&e.outbox)).collect();
+        for outbox in outboxes {
+            if let Ok(mut sample) = outbox.publisher.loan_slice_uninit(0) {
+                *sample.user_header_mut() =
+                    BatchHeader { magic: MAGIC, version: VERSION, reward_kind: SHUTDOWN, ..Default::default() };
+                let _ = sample.write_from_fn(|_| 0.0).send();
+                let _ = outbox.wake.notify();
+            }
         }
         if let Some(handle) = self.dispatcher.take() {
             let _ = handle.join();
@@ -564,7 +553,18 @@ fn drain(shared: &Shared) -> Result<(), String> {
         let mut state = shared.lock();
         match ResultKind::from_code(h.kind) {
             Some(ResultKind::Hello) => {
-                state.evaluators.entry(h.evaluator).or_insert(0);
+                // Once per evaluator (a hand-started one repeats its hello until it hears from
+                // a learner).
+                if let std::collections::btree_map::Entry::Vacant(slot) = state.evaluators.entry(h.evaluator) {
+                    match attach(shared, h.evaluator) {
+                        Ok(outbox) => {
+                            slot.insert(Attached { load: 0, outbox: Arc::new(outbox) });
+                        }
+                        Err(e) => {
+                            log_line(&format!("stepstone: evaluator {}: cannot open its inbox: {e}", h.evaluator))
+                        }
+                    }
+                }
             }
             Some(ResultKind::Bye) => lose_evaluator(&mut state, h.evaluator),
             Some(kind @ (ResultKind::Outcomes | ResultKind::Error)) => {
@@ -578,13 +578,14 @@ fn drain(shared: &Shared) -> Result<(), String> {
                         Pending::Failed(WireError::from_code(h.error))
                     };
                     state.pending.insert(h.batch_id, done);
-                    let was_full = state.in_flight + 1 >= shared.options.sizing.queue;
-                    state.in_flight = state.in_flight.saturating_sub(1);
-                    if let Some(load) = state.evaluators.get_mut(&target) {
-                        *load = load.saturating_sub(1);
+                    let mut was_full = false;
+                    if let Some(attached) = state.evaluators.get_mut(&target) {
+                        was_full = attached.load + 1 >= shared.options.sizing.queue;
+                        attached.load = attached.load.saturating_sub(1);
                     }
                     drop(state);
-                    // Senders waiting for room, when the queue was full.
+                    // Senders waiting for room (they wait only when every inbox is full),
+                    // when this one was.
                     if was_full {
                         shared.changed.notify_all();
                     }
@@ -603,16 +604,38 @@ fn lose_evaluator(state: &mut State, pid: u32) {
     if state.evaluators.remove(&pid).is_none() {
         return;
     }
-    let mut lost = 0;
     for pending in state.pending.values_mut() {
         if let Pending::Waiting { target } = pending
             && *target == pid
         {
             *pending = Pending::Lost;
-            lost += 1;
         }
     }
-    state.in_flight = state.in_flight.saturating_sub(lost);
+}
+
+/// The learner's ports on the inbox of the evaluator of process `pid`, which it created
+/// before its hello.
+fn attach(shared: &Shared, pid: u32) -> Result<Outbox, String> {
+    let sizing = &shared.options.sizing;
+    let inbox = Links::inbox(&shared.node, &shared.names, sizing, pid)?;
+    // Its subscriber is there before its hello. Without it batches would go nowhere and wait
+    // forever: an evaluator of another stepstone build, say, that speaks the same headers but
+    // has no inbox.
+    if inbox.batches.dynamic_config().number_of_subscribers() == 0 {
+        return Err("it has no batch subscriber (is it an evaluator of another stepstone build?)".into());
+    }
+    let publisher = inbox
+        .batches
+        .publisher_builder()
+        .initial_max_slice_len(sizing.max_batch_floats)
+        .max_loaned_samples(sizing.queue)
+        .create()
+        .map_err(|e| format!("batch publisher: {e:?}"))?;
+    // Connected before the first send: a sample sent before its subscriber is connected is lost.
+    iceoryx2::port::update_connections::UpdateConnections::update_connections(&publisher)
+        .map_err(|e| format!("batch publisher: {e:?}"))?;
+    let wake = inbox.ready.notifier_builder().create().map_err(|e| format!("batch notifier: {e:?}"))?;
+    Ok(Outbox { publisher, wake, _inbox: inbox })
 }
 
 fn check_liveness(shared: &Shared) {
@@ -721,7 +744,7 @@ impl PoolSession {
         teams: usize,
     ) -> anyhow::Result<u64> {
         let shared = &self.shared;
-        let (target, publisher) = {
+        let (target, outbox, id, start) = {
             let deadline = Instant::now() + shared.options.attach_timeout;
             let mut state = shared.lock();
             loop {
@@ -731,26 +754,33 @@ impl PoolSession {
                 if state.shutting_down {
                     bail!("the evaluator pool is shutting down");
                 }
-                // The least loaded, counting the one pinned to the core this thread runs on
-                // one batch lighter (and preferred among equals), with the sample from the
-                // target's core's publisher: a batch is then mostly written and read in one
-                // core's cache. (A standard batch, 145 KB, here: written in 4.5 us and read in
-                // 2.0 us on one core; written in 10.4 us over lines the other core read last,
-                // and read there in 9.2 us. The one batch of slack took the end-to-end bench's
-                // 2-over-1 from 1.60-1.77 to 1.80-1.89 in three pairs of runs.)
+                // The least loaded with room in its inbox, counting the one pinned to the core
+                // this thread runs on one batch lighter (and preferred among equals): its
+                // inbox's publisher loans the sample that evaluator returned last, so a batch
+                // is then mostly written and read in one core's cache. (A standard batch,
+                // 145 KB, here: written in 4.5 us and read in 2.0 us on one core; written in
+                // 10.4 us over lines the other core read last, and read there in 9.2 us. The
+                // one batch of slack took the end-to-end bench's 2-over-1 from 1.60-1.77 to
+                // 1.80-1.89 in three pairs of runs.)
                 let core_of = |pid: u32| state.children.iter().find(|(c, _)| c.id() == pid).and_then(|(_, core)| *core);
                 let here = current_cpu();
+                let queue = shared.options.sizing.queue;
                 let least = state
                     .evaluators
                     .iter()
-                    .min_by_key(|&(&pid, &load)| {
+                    .filter(|(_, attached)| attached.load + 1 < queue)
+                    .min_by_key(|&(&pid, attached)| {
                         let local = here.is_some() && core_of(pid) == here;
-                        (if local { load.saturating_sub(1) } else { load }, !local, pid)
+                        (if local { attached.load.saturating_sub(1) } else { attached.load }, !local, pid)
                     })
                     .map(|(pid, _)| *pid);
-                if let (Some(pid), true) = (least, state.in_flight + 1 < shared.options.sizing.queue) {
-                    let publisher = core_of(pid).and_then(|core| shared.batch_cores.iter().position(|&c| c == core));
-                    break (pid, publisher.unwrap_or(0));
+                if let Some(pid) = least {
+                    let start = Instant::now();
+                    let id = shared.next_batch.fetch_add(1, Ordering::Relaxed);
+                    state.pending.insert(id, Pending::Waiting { target: pid });
+                    let attached = state.evaluators.get_mut(&pid).expect("chosen among them");
+                    attached.load += 1;
+                    break (pid, Arc::clone(&attached.outbox), id, start);
                 }
                 if Instant::now() >= deadline {
                     bail!(
@@ -763,17 +793,10 @@ impl PoolSession {
                     shared.changed.wait_timeout(state, Duration::from_millis(50)).unwrap_or_else(|e| e.into_inner()).0;
             }
         };
-        let start = Instant::now();
-        let id = shared.next_batch.fetch_add(1, Ordering::Relaxed);
-        {
-            let mut state = shared.lock();
-            state.pending.insert(id, Pending::Waiting { target });
-            state.in_flight += 1;
-            *state.evaluators.entry(target).or_insert(0) += 1;
-        }
         let n = self.domain.n_rovers();
         let team_len = n * self.domain.n_weights();
-        let mut sample = shared.batches[publisher]
+        let mut sample = outbox
+            .publisher
             .loan_slice_uninit(teams * team_len + n)
             .map_err(|e| anyhow!("loan batch sample: {e:?}"))?;
         *sample.user_header_mut() = BatchHeader {
@@ -828,7 +851,7 @@ impl PoolSession {
         };
         let written = writing.elapsed();
         sample.send().map_err(|e| anyhow!("send batch: {e:?}"))?;
-        let _ = shared.wake.notify();
+        let _ = outbox.wake.notify();
         shared.write_ns.fetch_add(written.as_nanos() as u64, Ordering::Relaxed);
         shared.send_ns.fetch_add(start.elapsed().saturating_sub(written).as_nanos() as u64, Ordering::Relaxed);
         shared.sent.fetch_add(1, Ordering::Relaxed);

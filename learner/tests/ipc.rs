@@ -8,8 +8,8 @@ use iceoryx2::prelude::*;
 use stepstone::ipc::{PoolOptions, ProcessPool, files_of};
 use stepstone_evaluator::server::process_alive;
 use stepstone_shared::wire::{
-    BatchHeader, DEFAULT_SIZING, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, ServiceNames, Sizing, VERSION,
-    WireError, WorldHeader, wait_for_notification,
+    BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, ServiceNames, Sizing,
+    VERSION, WireError, WorldHeader, wait_for_notification,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -97,15 +97,18 @@ fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
 }
 
 #[test]
-fn same_seed_same_curves_in_process_and_with_one_and_two_evaluator_processes() {
+fn same_seed_same_curves_in_process_and_with_one_two_and_six_evaluator_processes() {
     let _starts = starts();
     let dir = temp("determinism");
     let exp = experiment(&dir, 40, 3);
     let exp = exp.to_str().unwrap();
+    // Six: more than this machine's cores, and more than the 4 the services were once sized
+    // for (every evaluator's queue held every batch; now each has an inbox of its own).
     let runs = [
         ("inproc", vec!["--in-process", "--workers", "1"]),
         ("one", vec!["--workers", "1"]),
         ("two", vec!["--workers", "2"]),
+        ("six", vec!["--workers", "6", "--no-pin"]),
     ];
     for (name, extra) in &runs {
         let out = dir.join(name);
@@ -116,7 +119,9 @@ fn same_seed_same_curves_in_process_and_with_one_and_two_evaluator_processes() {
     let reference = read(&dir.join("inproc"), "curves.csv");
     assert_eq!(read(&dir.join("one"), "curves.csv"), reference);
     assert_eq!(read(&dir.join("two"), "curves.csv"), reference);
+    assert_eq!(read(&dir.join("six"), "curves.csv"), reference);
     assert!(read(&dir.join("two"), "README.md").contains("2 evaluator processes"));
+    assert!(read(&dir.join("six"), "README.md").contains("6 evaluator processes"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -244,7 +249,8 @@ fn batch_header(domain: &Domain, world_id: u64, teams: usize, target: u32, batch
 /// A hand-started evaluator on a service of its own, with the test as its learner.
 struct RawLearner {
     results: iceoryx2::port::subscriber::Subscriber<Ipc, [AgentOutcome], ResultHeader>,
-    _node: Node<Ipc>,
+    node: Node<Ipc>,
+    names: ServiceNames,
     links: Links,
     evaluator: Child,
     /// Last: the files go once everything else is closed and the evaluator is gone.
@@ -267,7 +273,7 @@ impl RawLearner {
             .stderr(Stdio::piped())
             .spawn()
             .unwrap();
-        let raw = RawLearner { results, _node: node, links, evaluator, _clean: clean };
+        let raw = RawLearner { results, node, names, links, evaluator, _clean: clean };
         let pid = raw.evaluator.id();
         let mut hello = false;
         let start = Instant::now();
@@ -300,6 +306,17 @@ impl RawLearner {
         worlds
     }
 
+    /// The evaluator's inbox: a publisher of batches into it and the notifier that wakes it.
+    fn inbox(
+        &self,
+    ) -> (iceoryx2::port::publisher::Publisher<Ipc, [f32], BatchHeader>, iceoryx2::port::notifier::Notifier<Ipc>, Inbox)
+    {
+        let inbox = Links::inbox(&self.node, &self.names, &DEFAULT_SIZING, self.evaluator.id()).unwrap();
+        let batches = inbox.batches.publisher_builder().initial_max_slice_len(1 << 16).create().unwrap();
+        let wake = inbox.ready.notifier_builder().create().unwrap();
+        (batches, wake, inbox)
+    }
+
     /// The evaluator's answer to batch `batch_id`.
     fn answer(&self, batch_id: u64) -> (ResultHeader, Vec<AgentOutcome>) {
         let start = Instant::now();
@@ -327,8 +344,7 @@ impl Drop for RawLearner {
 fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
     let _starts = starts();
     let raw = RawLearner::start("raw");
-    let batches = raw.links.batches.publisher_builder().initial_max_slice_len(1 << 16).create().unwrap();
-    let wake = raw.links.batch_ready.notifier_builder().create().unwrap();
+    let (batches, wake, _inbox) = raw.inbox();
     let pid = raw.evaluator.id();
     let domain = Domain::from_toml("coupling = 2\nrovers = [3]\npois = 4\nhidden = 2").unwrap();
     let _world = raw.send_world(&domain, 9);
@@ -372,58 +388,6 @@ fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
     assert!(outcomes.iter().all(|o| o.g_calls >= 3));
 }
 
-#[test]
-fn a_busy_evaluator_keeps_taking_the_samples_of_a_later_publisher() {
-    let _starts = starts();
-    let raw = RawLearner::start("sweep");
-    // Two publishers: one for the evaluator's own batches (with 48-rover teams each takes
-    // milliseconds), one for batches to another evaluator, which this one drops. Which of the
-    // two a subscriber takes from first is iceoryx2's business: both ways round.
-    let publishers: [_; 2] =
-        std::array::from_fn(|_| raw.links.batches.publisher_builder().initial_max_slice_len(1 << 20).create().unwrap());
-    let wake = raw.links.batch_ready.notifier_builder().create().unwrap();
-    let domain = Domain::from_toml("rovers = [48]\npois = 40\ncoupling = 3").unwrap();
-    let _world = raw.send_world(&domain, 4);
-    let (n, teams) = (domain.n_rovers(), 32);
-    let header = |batch_id: u64, target: u32| batch_header(&domain, 4, teams, target, batch_id);
-    // The teams' weights, then the rovers' failure flags (none failed).
-    let mut weights: Vec<f32> = (0..teams * n * domain.n_weights()).map(|k| (k % 17) as f32 / 8.0 - 1.0).collect();
-    weights.resize(weights.len() + n, 0.0);
-    let queue = DEFAULT_SIZING.queue as u64;
-    for (round, (own, other)) in [(0, 1), (1, 0)].into_iter().enumerate() {
-        let (own, other) = (&publishers[own], &publishers[other]);
-        let first = 100 * round as u64;
-        // Fewer of its own batches than a subscriber's queue holds, all waiting.
-        for id in first..first + queue - 1 {
-            let mut sample = own.loan_slice_uninit(weights.len()).unwrap().write_from_slice(&weights);
-            *sample.user_header_mut() = header(id, raw.evaluator.id());
-            sample.send().unwrap();
-            wake.notify().unwrap();
-        }
-        raw.answer(first);
-        // While it works through the rest: more samples for another evaluator than its queue
-        // from the other publisher holds. A send into a full queue waits until the evaluator
-        // takes one; evaluating its own batches one after the other, it took nothing from the
-        // other publisher while the first one it looks at had more of its own.
-        let start = Instant::now();
-        let mut longest = Duration::ZERO;
-        for id in 0..queue + 4 {
-            let mut sample = other.loan_slice_uninit(1).unwrap().write_from_slice(&[0.0]);
-            *sample.user_header_mut() = header(1000 + first + id, u32::MAX);
-            let sent = Instant::now();
-            sample.send().unwrap();
-            longest = longest.max(sent.elapsed());
-            wake.notify().unwrap();
-        }
-        raw.answer(first + queue - 2);
-        let all = start.elapsed();
-        assert!(
-            longest * 3 < all,
-            "round {round}: a send to the other publisher waited {longest:?} of the {all:?} the evaluator took for its own batches"
-        );
-    }
-}
-
 /// Leaves the state a drain that races two notifications can leave behind: the listener's
 /// shared state says "notified" and its socket is empty (the datagram is taken here by hand).
 fn raced_notification(
@@ -448,8 +412,8 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
     let names = ServiceNames::new(&service).unwrap();
     let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
     let links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
-    let listener = links.batch_ready.listener_builder().create().unwrap();
-    let notifier = links.batch_ready.notifier_builder().create().unwrap();
+    let listener = links.result_ready.listener_builder().create().unwrap();
+    let notifier = links.result_ready.notifier_builder().create().unwrap();
     let long = Duration::from_secs(20);
     // Nothing sent: the wait lasts its timeout (rounded up to whole milliseconds).
     let start = Instant::now();
@@ -507,6 +471,119 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
     let start = Instant::now();
     wait_for_notification(&listener, long, Notifiers::One);
     assert!(start.elapsed() < Duration::from_secs(5), "the raced state was not cleared");
+}
+
+/// A process that says hello on a run's results but has no inbox (an evaluator of another
+/// build, say: this test process here) is not taken for an evaluator; the batches all go to
+/// the real one. (Attached, it would get about half of them, and they would wait forever: it
+/// is alive, so it is never given up on.)
+#[test]
+fn a_hello_without_an_inbox_gets_no_batches() {
+    let _starts = starts();
+    use stepstone::eval::Backend;
+    let mut options = PoolOptions::new(1);
+    options.pin = false;
+    options.executable = Some(evaluator_exe());
+    let pool = ProcessPool::start(options).unwrap();
+    pool.wait_for_evaluators(1, Duration::from_secs(20)).unwrap();
+    let names = ServiceNames::new(pool.service()).unwrap();
+    let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
+    let links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
+    let results = links.results.publisher_builder().initial_max_slice_len(1).create().unwrap();
+    let ready = links.result_ready.notifier_builder().create().unwrap();
+    let me = std::process::id();
+    let mut hello = results.loan_slice_uninit(0).unwrap().write_from_fn(|_| AgentOutcome::default());
+    *hello.user_header_mut() = ResultHeader {
+        magic: MAGIC,
+        version: VERSION,
+        evaluator: me,
+        kind: ResultKind::Hello as u32,
+        ..Default::default()
+    };
+    hello.send().unwrap();
+    ready.notify().unwrap();
+    // The dispatcher takes it within its 20 ms wait.
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(pool.evaluators().len(), 1, "{:?}", pool.evaluators());
+    let domain = Domain::from_toml("coupling = 3").unwrap();
+    let weights: Vec<f32> = (0..4 * domain.n_rovers() * domain.n_weights()).map(|k| (k % 5) as f32 / 5.0).collect();
+    let failed = vec![false; domain.n_rovers()];
+    let (done, finished) = std::sync::mpsc::channel();
+    std::thread::scope(|scope| {
+        for world in 0..4 {
+            let (pool, domain, weights, failed, done) = (&pool, &domain, &weights, &failed, done.clone());
+            scope.spawn(move || {
+                let mut session = pool.open(domain, world).unwrap();
+                let mut out = vec![AgentOutcome::default(); 4 * domain.n_rovers()];
+                for _ in 0..10 {
+                    session.evaluate(weights, failed, RewardKind::G, &mut out).unwrap();
+                }
+                done.send(()).unwrap();
+            });
+        }
+        for _ in 0..4 {
+            if finished.recv_timeout(Duration::from_secs(30)).is_err() {
+                // The stuck sessions never return: end the test process rather than hang.
+                let message = "batches went to the process without an inbox and were never answered";
+                let _ = std::io::Write::write_all(&mut std::io::stderr(), message.as_bytes());
+                std::process::exit(1);
+            }
+        }
+    });
+}
+
+/// Bytes of a run's files in `/dev/shm` (their sizes: what the segments may grow to use).
+fn shm_bytes(service: &str) -> u64 {
+    files_of(service)
+        .iter()
+        .filter(|p| p.starts_with("/dev/shm"))
+        .map(|p| std::fs::metadata(p).map_or(0, |m| m.len()))
+        .sum()
+}
+
+/// What a pool's services take in `/dev/shm`, once every segment exists (a session's world
+/// published and a batch evaluated by every evaluator), is within `Sizing::total_bytes`, and
+/// each more evaluator adds `Sizing::evaluator_bytes` at most (the services grow linearly
+/// with the evaluators: with one batch service for all, 16 evaluators would have needed about
+/// 19 GB).
+#[test]
+fn shared_memory_is_what_the_sizing_says_and_grows_linearly_with_the_evaluators() {
+    let _starts = starts();
+    use stepstone::eval::Backend;
+    let domain = Domain::from_toml("coupling = 3").unwrap();
+    let weights: Vec<f32> = (0..16 * domain.n_rovers() * domain.n_weights()).map(|k| (k % 7) as f32 / 7.0).collect();
+    let failed = vec![false; domain.n_rovers()];
+    let measure = |processes: usize| -> u64 {
+        let mut options = PoolOptions::new(processes);
+        options.pin = false;
+        options.executable = Some(evaluator_exe());
+        let pool = ProcessPool::start(options).unwrap();
+        pool.wait_for_evaluators(processes, Duration::from_secs(20)).unwrap();
+        // More batches at once than evaluators, so that each evaluates some.
+        std::thread::scope(|scope| {
+            for world in 0..2 * processes as u64 {
+                let (pool, domain, weights, failed) = (&pool, &domain, &weights, &failed);
+                scope.spawn(move || {
+                    let mut session = pool.open(domain, world).unwrap();
+                    let mut out = vec![AgentOutcome::default(); 16 * domain.n_rovers()];
+                    for _ in 0..5 {
+                        session.evaluate(weights, failed, RewardKind::G, &mut out).unwrap();
+                    }
+                });
+            }
+        });
+        shm_bytes(pool.service())
+    };
+    let s = DEFAULT_SIZING;
+    let (one, three) = (measure(1), measure(3));
+    assert!(one > 0 && one <= s.total_bytes(1), "1 evaluator: {one} bytes, sized {}", s.total_bytes(1));
+    assert!(three <= s.total_bytes(3), "3 evaluators: {three} bytes, sized {}", s.total_bytes(3));
+    let each = (three - one) / 2;
+    assert!(
+        each <= s.evaluator_bytes() && each >= s.evaluator_bytes() * 3 / 4,
+        "each more evaluator: {each} bytes, sized {}",
+        s.evaluator_bytes()
+    );
 }
 
 #[test]

@@ -6,11 +6,12 @@
 //! derived from `<service>`:
 //! - `worlds` (learner -> evaluators): one sample per world: [`WorldHeader`] + the domain
 //!   TOML as bytes. Kept in the service history so that late evaluators receive it.
-//! - `batches` (learner -> evaluators): [`BatchHeader`] + `team_count x agents x weights`
-//!   weights, then one failure flag (0.0 or 1.0) per agent. Each batch names its target
-//!   evaluator; the others drop it.
-//! - `results` (evaluators -> learner): [`ResultHeader`] + one [`AgentOutcome`] per agent.
-//! - `batch-ready`, `result-ready`: events that wake the sleeping side.
+//! - `batches-<pid>` (learner -> the evaluator of process `pid`, its inbox): [`BatchHeader`] +
+//!   `team_count x agents x weights` weights, then one failure flag (0.0 or 1.0) per agent;
+//!   `batch-ready-<pid>` wakes that evaluator. One inbox per evaluator, so the shared memory
+//!   grows with the number of evaluators, not with its square (see [`Sizing`]).
+//! - `results` (evaluators -> learner): [`ResultHeader`] + one [`AgentOutcome`] per agent;
+//!   `result-ready` wakes the learner's dispatcher, `done-<world>` one session's thread.
 
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::*;
@@ -169,39 +170,90 @@ impl ServiceNames {
 
 /// How big the services are. Both sides must agree: they use [`DEFAULT_SIZING`] unless both
 /// are told otherwise.
+///
+/// Every evaluator has an inbox of its own (`batches-<pid>`, one subscriber) and its own
+/// results publisher (each connection to the learner's subscriber has a queue of its own), so
+/// the shared memory of a run is a fixed part (the worlds) plus [`Sizing::evaluator_bytes`]
+/// per evaluator. (When every evaluator subscribed to one batch service, every queue held
+/// every batch and the learner had one publisher per core: 16 evaluators would have needed
+/// about 19 GB, and the default was capped at 4.)
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Sizing {
-    /// Evaluator processes that may attach at once.
+    /// Evaluator processes that may attach at once: the ports and nodes of the shared
+    /// services (a few bytes each), not their samples.
     pub max_evaluators: usize,
     /// Largest batch part, in floats.
     pub max_batch_floats: usize,
     /// Largest result part, in outcomes.
     pub max_result_outcomes: usize,
-    /// Batches in flight at once, in all: every evaluator's subscriber sees every batch (each
-    /// names its target), so each queue holds them all. The learner keeps below this.
+    /// Batches in flight at once to one evaluator: its inbox holds them all. The learner
+    /// keeps below this.
     pub queue: usize,
-    /// Worlds kept for evaluators that attach late.
+    /// Worlds kept for evaluators that attach late (one that misses a world asks for it
+    /// again: it answers `UnknownWorld` and the session publishes its world once more).
     pub world_history: usize,
 }
 
 /// The sizes both sides use unless told otherwise.
 pub const DEFAULT_SIZING: Sizing =
-    Sizing { max_evaluators: 4, max_batch_floats: 1 << 19, max_result_outcomes: 1 << 15, queue: 16, world_history: 64 };
+    Sizing { max_evaluators: 64, max_batch_floats: 1 << 19, max_result_outcomes: 1 << 15, queue: 8, world_history: 16 };
+
+/// Publishers an inbox admits: the learner's, and two more (the tests' raw ones).
+const INBOX_PUBLISHERS: usize = 3;
+
+/// Subscribers of the results: the learner's, and one more (a test's raw learner).
+const RESULT_SUBSCRIBERS: usize = 2;
+
+/// Result samples an evaluator may send beyond one per batch in flight before the learner
+/// takes them: hellos (repeated while it has seen no learner), a bye, rejections.
+const RESULT_SLACK: usize = 8;
+
+/// Samples an evaluator borrows from its inbox at once, and the learner from the results.
+const BORROWED: usize = 2;
+
+/// The largest world sample, in bytes (a domain's TOML).
+pub const MAX_WORLD_BYTES: usize = 1 << 16;
+
+/// World samples the learner may have loaned at once (every session may publish its world
+/// again at the same moment after an evaluator died; more wait their turn).
+pub const WORLD_LOANS: usize = 16;
+
+/// Bytes of a run's management segments, connections and event services, roughly: a
+/// fixed part and a part per evaluator (measured: well under these).
+const MANAGEMENT_BYTES: u64 = 4 << 20;
+const MANAGEMENT_BYTES_PER_EVALUATOR: u64 = 1 << 20;
+
+/// Bytes of one sample slot of `payload` bytes (the sample's header and alignment).
+fn slot_bytes(payload: u64) -> u64 {
+    payload + 256
+}
 
 impl Sizing {
-    /// Bytes of shared memory the batch service needs at most (the biggest segment).
-    pub fn batch_segment_bytes(&self) -> u64 {
-        let slots = (self.max_evaluators + 1) * (self.queue + 2) + self.queue * self.max_evaluators + 2;
-        slots as u64 * (self.max_batch_floats as u64 * 4 + 256)
+    /// Bytes of shared memory one evaluator's services need at most: its inbox (the
+    /// learner's publisher: `queue` buffered, `BORROWED` borrowed, `queue` loaned) and its
+    /// results publisher (`queue + RESULT_SLACK` buffered and `BORROWED` borrowed for each
+    /// subscriber, `BORROWED` loaned), as iceoryx2 sizes a publisher's data segment
+    /// (subscribers x (buffer + borrowed) + history + loaned samples).
+    pub fn evaluator_bytes(&self) -> u64 {
+        let inbox = (self.queue + BORROWED) + self.queue;
+        let result = RESULT_SUBSCRIBERS * (self.queue + RESULT_SLACK + BORROWED) + BORROWED;
+        let outcome = std::mem::size_of::<AgentOutcome>() as u64;
+        inbox as u64 * slot_bytes(self.max_batch_floats as u64 * 4)
+            + result as u64 * slot_bytes(self.max_result_outcomes as u64 * outcome)
+            + MANAGEMENT_BYTES_PER_EVALUATOR
     }
 
-    /// Bytes all services of a run need at most, roughly, with one batch publisher (the
-    /// learner has one per core it pins evaluators to: add a [`Sizing::batch_segment_bytes`]
-    /// for each more).
-    pub fn total_bytes(&self) -> u64 {
-        let result = (self.queue * 2 + 4) as u64
-            * (self.max_result_outcomes as u64 * std::mem::size_of::<AgentOutcome>() as u64 + 256);
-        self.batch_segment_bytes() + self.max_evaluators as u64 * result + (self.world_history as u64 + 4) * 70_000
+    /// Bytes of shared memory the learner's world publisher needs at most (every evaluator's
+    /// subscriber buffers the history, plus the history itself and the loans), and the
+    /// run's management segments.
+    pub fn world_bytes(&self) -> u64 {
+        let slots = (self.max_evaluators + 2) * (self.world_history + BORROWED) + self.world_history + WORLD_LOANS;
+        slots as u64 * slot_bytes(MAX_WORLD_BYTES as u64) + MANAGEMENT_BYTES
+    }
+
+    /// Bytes all services of a run with `evaluators` evaluator processes need at most.
+    pub fn total_bytes(&self, evaluators: usize) -> u64 {
+        self.world_bytes() + evaluators as u64 * self.evaluator_bytes()
     }
 }
 
@@ -217,61 +269,52 @@ fn service_name(names: &ServiceNames, what: &str) -> Result<ServiceName, String>
     names.name(what).as_str().try_into().map_err(|e| format!("service name {}: {e:?}", names.name(what)))
 }
 
-/// The settings every event service of a run shares (up to `listeners` listeners), for
-/// both sides to open or create with.
+/// The settings of an event service of a run (up to `notifiers` notifiers and `listeners`
+/// listeners), for both sides to open or create with.
 fn event_service(
     node: &Node<Ipc>,
     name: &ServiceName,
-    sizing: &Sizing,
+    notifiers: usize,
     listeners: usize,
 ) -> iceoryx2::service::builder::event::Builder<Ipc> {
-    let ports = sizing.max_evaluators + 2;
     node.service_builder(name)
         .event()
         .event_id_max_value(EVENT_ID_MAX)
-        .max_notifiers(ports + 2)
+        .max_notifiers(notifiers)
         .max_listeners(listeners)
-        .max_nodes(ports + 4)
+        .max_nodes(notifiers + listeners + 2)
 }
 
-/// The port factories of one run's services, opened or created with identical settings by
-/// both sides.
+/// The port factories of one run's shared services, opened or created with identical
+/// settings by both sides.
 pub struct Links {
-    pub batches: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], BatchHeader>,
     pub results: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [AgentOutcome], ResultHeader>,
     pub worlds: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], WorldHeader>,
-    pub batch_ready: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
     pub result_ready: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+}
+
+/// One evaluator's inbox: the batches addressed to it and the event that wakes it for them.
+/// The evaluator creates it before its hello; the learner opens it when the hello arrives.
+pub struct Inbox {
+    pub batches: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [f32], BatchHeader>,
+    pub ready: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
 }
 
 impl Links {
     pub fn open(node: &Node<Ipc>, names: &ServiceNames, sizing: &Sizing) -> Result<Links, String> {
         let name = |what: &str| service_name(names, what);
+        // Every evaluator, the learner, and two more (a test's raw ports).
         let ports = sizing.max_evaluators + 2;
-        let batches = node
-            .service_builder(&name("batches")?)
-            .publish_subscribe::<[f32]>()
-            .user_header::<BatchHeader>()
-            // The learner's, one per core evaluators are pinned to, and two more (the tests'
-            // raw publishers).
-            .max_publishers(sizing.max_evaluators + 2)
-            .max_subscribers(ports)
-            .max_nodes(ports + 4)
-            .subscriber_max_buffer_size(sizing.queue)
-            .subscriber_max_borrowed_samples(2)
-            .history_size(0)
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .map_err(|e| format!("{}: {e:?}", names.name("batches")))?;
         let results = node
             .service_builder(&name("results")?)
             .publish_subscribe::<[AgentOutcome]>()
             .user_header::<ResultHeader>()
-            .max_publishers(ports + 2)
-            .max_subscribers(4)
-            .max_nodes(ports + 4)
-            .subscriber_max_buffer_size(sizing.queue * ports)
-            .subscriber_max_borrowed_samples(2)
+            .max_publishers(ports)
+            .max_subscribers(RESULT_SUBSCRIBERS)
+            .max_nodes(ports + 2)
+            // Per connection: each evaluator's results have a queue of their own.
+            .subscriber_max_buffer_size(sizing.queue + RESULT_SLACK)
+            .subscriber_max_borrowed_samples(BORROWED)
             .history_size(0)
             .enable_safe_overflow(false)
             .open_or_create()
@@ -282,19 +325,39 @@ impl Links {
             .user_header::<WorldHeader>()
             .max_publishers(4)
             .max_subscribers(ports)
-            .max_nodes(ports + 4)
+            .max_nodes(ports + 2)
             .history_size(sizing.world_history)
             .subscriber_max_buffer_size(sizing.world_history)
-            .subscriber_max_borrowed_samples(2)
+            .subscriber_max_borrowed_samples(BORROWED)
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| format!("{}: {e:?}", names.name("worlds")))?;
-        let event = |what: &str| -> Result<_, String> {
-            event_service(node, &name(what)?, sizing, ports + 2)
-                .open_or_create()
-                .map_err(|e| format!("{}: {e:?}", names.name(what)))
-        };
-        Ok(Links { batches, results, worlds, batch_ready: event("batch-ready")?, result_ready: event("result-ready")? })
+        let result_ready = event_service(node, &name("result-ready")?, ports, 2)
+            .open_or_create()
+            .map_err(|e| format!("{}: {e:?}", names.name("result-ready")))?;
+        Ok(Links { results, worlds, result_ready })
+    }
+
+    /// The inbox of the evaluator of process `evaluator`, opened or created.
+    pub fn inbox(node: &Node<Ipc>, names: &ServiceNames, sizing: &Sizing, evaluator: u32) -> Result<Inbox, String> {
+        let (what, ready) = (format!("batches-{evaluator}"), format!("batch-ready-{evaluator}"));
+        let batches = node
+            .service_builder(&service_name(names, &what)?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<BatchHeader>()
+            .max_publishers(INBOX_PUBLISHERS)
+            .max_subscribers(1)
+            .max_nodes(INBOX_PUBLISHERS + 2)
+            .subscriber_max_buffer_size(sizing.queue)
+            .subscriber_max_borrowed_samples(BORROWED)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| format!("{}: {e:?}", names.name(&what)))?;
+        let ready = event_service(node, &service_name(names, &ready)?, INBOX_PUBLISHERS, 1)
+            .open_or_create()
+            .map_err(|e| format!("{}: {e:?}", names.name(&ready)))?;
+        Ok(Inbox { batches, ready })
     }
 
     /// The event service that announces the outcomes of one session's batches (the session of
@@ -309,7 +372,8 @@ impl Links {
         create: bool,
     ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, String> {
         let what = format!("done-{world_id}");
-        let builder = event_service(node, &service_name(names, &what)?, sizing, 2);
+        // Every evaluator notifies it; the session's thread listens.
+        let builder = event_service(node, &service_name(names, &what)?, sizing.max_evaluators + 2, 2);
         let failed = |e: &dyn std::fmt::Debug| format!("{}: {e:?}", names.name(&what));
         if create { builder.open_or_create().map_err(|e| failed(&e)) } else { builder.open().map_err(|e| failed(&e)) }
     }

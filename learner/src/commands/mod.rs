@@ -162,12 +162,15 @@ mod tests {
     use super::*;
 
     /// Without `--workers` a pool takes one process per CPU up to what the services are sized
-    /// for, so the default run starts on a machine of any size (on 16 CPUs it asked for 16
-    /// and stopped: at most 4); `--workers` is taken as given, and checked by the pool.
+    /// for, so the default run starts on a machine of any size; `--workers` is taken as
+    /// given, and checked by the pool. (The services were sized for 4 evaluators, and a
+    /// 16-CPU machine got 4; now for 64.)
     #[test]
     fn default_processes_fit_the_services() {
         let max = stepstone_shared::wire::DEFAULT_SIZING.max_evaluators;
-        assert_eq!(crate::ipc::default_processes(16), max);
+        assert_eq!(max, 64);
+        assert_eq!(crate::ipc::default_processes(16), 16);
+        assert_eq!(crate::ipc::default_processes(256), max);
         assert_eq!(crate::ipc::default_processes(2), 2);
         assert_eq!(crate::ipc::default_processes(1), 1);
         assert_eq!(crate::ipc::default_processes(0), 1);
