@@ -72,6 +72,16 @@ pub fn process_alive(pid: u32) -> bool {
     }
 }
 
+/// Free bytes in `/dev/shm`, where the services' shared memory lives (`None`: not known).
+pub fn shm_free_bytes() -> Option<u64> {
+    let path = std::ffi::CString::new("/dev/shm").ok()?;
+    // SAFETY: `statvfs` is plain integers, for which all zeros is a valid value.
+    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `path` is a valid C string and `stat` a valid out-pointer.
+    let rc = unsafe { libc::statvfs(path.as_ptr(), &mut stat) };
+    (rc == 0).then(|| stat.f_bavail as u64 * stat.f_frsize as u64)
+}
+
 /// A log line on stderr; one that cannot be written (the learner's stderr, which the
 /// evaluator shares, closed) is dropped: `eprintln!` would panic, and the evaluator stop.
 fn log(message: &str) {
@@ -90,6 +100,19 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
             Some(&id) if core_affinity::set_for_current(id) => {}
             _ => log(&format!("could not pin to core {core}; running unpinned")),
         }
+    }
+    // `/dev/shm` is sparse: a segment bigger than what is free is created fine, and the
+    // process dies of SIGBUS when it touches the pages that are not there. (The learner checks
+    // for the evaluators it spawns; this covers one started by hand.)
+    let need = options.sizing.evaluator_bytes();
+    if let Some(free) = shm_free_bytes()
+        && free < need
+    {
+        return Err(format!(
+            "out of shared memory: this evaluator's services need up to {} MiB in /dev/shm but only {} MiB are free; enlarge /dev/shm or lower the batch size",
+            need >> 20,
+            free >> 20
+        ));
     }
     let names = ServiceNames::new(&options.service)?;
     let config = names.config()?;

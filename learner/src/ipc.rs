@@ -28,7 +28,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use stepstone_evaluator::server::{SPAWNED_NICE, process_alive};
+use stepstone_evaluator::server::{SPAWNED_NICE, process_alive, shm_free_bytes};
 use stepstone_evaluator::{Kernel, Trajectory, World};
 use stepstone_shared::wire::{
     BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, MAX_WORLD_BYTES, Notifiers, ResultHeader, ResultKind,
@@ -249,15 +249,6 @@ pub fn files_of(service: &str) -> Vec<PathBuf> {
         walk(Path::new(dir), &prefix, &mut found);
     }
     found
-}
-
-/// Free bytes in `/dev/shm`.
-fn shm_free_bytes() -> Option<u64> {
-    let path = std::ffi::CString::new("/dev/shm").ok()?;
-    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
-    // SAFETY: `path` is a valid C string and `stat` a valid out-pointer.
-    let rc = unsafe { libc::statvfs(path.as_ptr(), &mut stat) };
-    (rc == 0).then(|| stat.f_bavail as u64 * stat.f_frsize as u64)
 }
 
 /// The evaluator command: `options.executable`, `$STEPSTONE_EVALUATOR`, `stepstone-evaluator`

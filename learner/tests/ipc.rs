@@ -594,6 +594,21 @@ fn too_little_shared_memory_is_a_clear_error_at_start() {
     options.executable = Some(evaluator_exe());
     let err = ProcessPool::start(options).err().expect("must not start").to_string();
     assert!(err.contains("out of shared memory"), "{err}");
+    // An evaluator started by hand checks for its own services.
+    let service = format!("shm-{}", std::process::id());
+    // Its learner gone from the start: an evaluator that did not check would serve until it
+    // noticed, then exit 0.
+    let mut gone = Command::new("true").spawn().unwrap();
+    gone.wait().unwrap();
+    let out = Command::new(evaluator_exe())
+        .args(["--service", &service, "--parent", &gone.id().to_string()])
+        .args(["--max-batch-floats", &(1u64 << 40).to_string()])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("out of shared memory"), "{stderr}");
+    assert!(files_of(&service).is_empty(), "{:?}", files_of(&service));
 }
 
 #[test]
