@@ -31,8 +31,8 @@ use iceoryx2::prelude::*;
 use stepstone_evaluator::server::{SPAWNED_NICE, process_alive, shm_free_bytes};
 use stepstone_evaluator::{Kernel, Trajectory, World};
 use stepstone_shared::wire::{
-    BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, MAX_WORLD_BYTES, Notifiers, ResultHeader, ResultKind,
-    SHUTDOWN, ServiceNames, Sizing, VERSION, WORLD_LOANS, WireError, WorldHeader,
+    BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, SHUTDOWN, ServiceNames,
+    Sizing, VERSION, WORLD_BYTES, WORLD_LOANS, WireError, WorldHeader,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -383,7 +383,7 @@ impl ProcessPool {
         let worlds = links
             .worlds
             .publisher_builder()
-            .initial_max_slice_len(MAX_WORLD_BYTES)
+            .initial_max_slice_len(WORLD_BYTES)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(WORLD_LOANS)
             .create()

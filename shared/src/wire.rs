@@ -196,7 +196,7 @@ pub struct Sizing {
 
 /// The sizes both sides use unless told otherwise.
 pub const DEFAULT_SIZING: Sizing =
-    Sizing { max_evaluators: 64, max_batch_floats: 1 << 19, max_result_outcomes: 1 << 15, queue: 8, world_history: 16 };
+    Sizing { max_evaluators: 64, max_batch_floats: 1 << 19, max_result_outcomes: 1 << 15, queue: 8, world_history: 64 };
 
 /// Publishers an inbox admits: the learner's, and two more (the tests' raw ones).
 const INBOX_PUBLISHERS: usize = 3;
@@ -211,8 +211,10 @@ const RESULT_SLACK: usize = 8;
 /// Samples an evaluator borrows from its inbox at once, and the learner from the results.
 const BORROWED: usize = 2;
 
-/// The largest world sample, in bytes (a domain's TOML).
-pub const MAX_WORLD_BYTES: usize = 1 << 16;
+/// The world samples' first size, in bytes: a domain's TOML (the standard one is about 700
+/// bytes). The learner's world publisher doubles its samples for a bigger one (iceoryx2's
+/// power-of-two allocation); [`Sizing::world_bytes`] counts this size.
+pub const WORLD_BYTES: usize = 1 << 12;
 
 /// World samples the learner may have loaned at once (every session may publish its world
 /// again at the same moment after an evaluator died; more wait their turn).
@@ -221,7 +223,7 @@ pub const WORLD_LOANS: usize = 16;
 /// Bytes of a run's management segments, connections and event services, roughly: a
 /// fixed part and a part per evaluator (measured: well under these).
 const MANAGEMENT_BYTES: u64 = 4 << 20;
-const MANAGEMENT_BYTES_PER_EVALUATOR: u64 = 1 << 20;
+const MANAGEMENT_BYTES_PER_EVALUATOR: u64 = 2 << 20;
 
 /// Bytes of one sample slot of `payload` bytes (the sample's header and alignment).
 fn slot_bytes(payload: u64) -> u64 {
@@ -248,7 +250,7 @@ impl Sizing {
     /// run's management segments.
     pub fn world_bytes(&self) -> u64 {
         let slots = (self.max_evaluators + 2) * (self.world_history + BORROWED) + self.world_history + WORLD_LOANS;
-        slots as u64 * slot_bytes(MAX_WORLD_BYTES as u64) + MANAGEMENT_BYTES
+        slots as u64 * slot_bytes(WORLD_BYTES as u64) + MANAGEMENT_BYTES
     }
 
     /// Bytes all services of a run with `evaluators` evaluator processes need at most.
