@@ -56,6 +56,9 @@ fn lower_priority(nice: u8) -> Result<(), String> {
     Ok(())
 }
 
+/// How long an evaluator waits for a learner on its service before it says it is waiting.
+pub const NO_LEARNER_NOTICE: Duration = Duration::from_secs(3);
+
 /// Session notifiers an evaluator keeps at most (a run opens one session per trial); past
 /// that they are all dropped and opened again as batches come.
 const MAX_SESSION_NOTIFIERS: usize = 64;
@@ -184,6 +187,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
     let mut learner = options.parent_pid;
     let mut last_check = Instant::now();
     let mut last_hello = Instant::now();
+    let (started, mut said_waiting) = (Instant::now(), false);
     let mut worked = false;
     let mut failed: Vec<bool> = Vec::new();
     'serve: loop {
@@ -284,6 +288,21 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                 break;
             }
             node.try_cleanup_dead_nodes();
+            // Said once: with no learner listening on the service, a mistyped name (or the
+            // name of a `stepstone serve`, whose own evaluators are on a service of their
+            // own) would otherwise look like an evaluator at work.
+            if !said_waiting
+                && started.elapsed() > NO_LEARNER_NOTICE
+                && links.results.dynamic_config().number_of_subscribers() == 0
+            {
+                said_waiting = true;
+                log(&format!(
+                    "no learner on service `{}` after {} s (a run started with `--service {}` attaches this evaluator); waiting",
+                    options.service,
+                    NO_LEARNER_NOTICE.as_secs(),
+                    options.service
+                ));
+            }
         }
         // A learner that attached after our first hello (hand-started evaluators) learns of us
         // from a repeated hello while we have seen no learner.

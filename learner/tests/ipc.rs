@@ -648,6 +648,40 @@ fn an_evaluator_started_by_hand_attaches_to_a_running_learner() {
     assert!(files_of(&service).is_empty(), "{:?}", files_of(&service));
 }
 
+/// An evaluator started by hand on a service no learner listens on (a mistyped name) says
+/// so once, and keeps waiting for one.
+#[test]
+fn an_evaluator_with_no_learner_says_it_is_waiting() {
+    let _starts = starts();
+    let service = format!("nobody-{}", std::process::id());
+    let _clean = CleanFiles(service.clone());
+    let mut evaluator = Command::new(evaluator_exe())
+        .args(["--service", &service, "--parent", &std::process::id().to_string()])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = evaluator.stderr.take().unwrap();
+    let (lines, said) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = lines.send(line);
+        }
+    });
+    let notice = stepstone_evaluator::server::NO_LEARNER_NOTICE;
+    let deadline = Instant::now() + notice + Duration::from_secs(10);
+    let mut seen = Vec::new();
+    while Instant::now() < deadline && !seen.iter().any(|l: &String| l.contains("no learner on service")) {
+        if let Ok(line) = said.recv_timeout(Duration::from_millis(100)) {
+            seen.push(line);
+        }
+    }
+    assert!(matches!(evaluator.try_wait(), Ok(None)), "it should keep waiting: {seen:?}");
+    let _ = evaluator.kill();
+    let _ = evaluator.wait();
+    assert!(seen.iter().any(|l| l.contains(&format!("no learner on service `{service}`"))), "{seen:?}");
+}
+
 #[test]
 fn batches_split_into_several_samples_equal_in_process_on_both_write_paths() {
     let _starts = starts();
