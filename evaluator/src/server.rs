@@ -214,13 +214,10 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
         }
         worked = false;
         drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);
-        // The inbox's samples in the order they came: only the learner's publisher writes
-        // here, and every sample is for this evaluator (one that names another is dropped).
+        // The inbox's samples in the order they came: the inbox is the address, every sample
+        // in it is this evaluator's.
         while let Ok(Some(sample)) = batches.receive() {
             let h = *sample.user_header();
-            if h.target != me && h.target != 0 {
-                continue;
-            }
             if h.magic == MAGIC && h.reward_kind == SHUTDOWN {
                 break 'serve;
             }

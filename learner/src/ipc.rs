@@ -133,9 +133,11 @@ struct Outbox {
     _inbox: Inbox,
 }
 
-/// An evaluator the learner knows: its batches in flight and its inbox.
+/// An evaluator the learner knows: its batches in flight, the core it is pinned to (one
+/// this pool spawned pinned), and its inbox.
 struct Attached {
     load: usize,
+    core: Option<usize>,
     outbox: Arc<Outbox>,
 }
 
@@ -544,12 +546,15 @@ fn drain(shared: &Shared) -> Result<(), String> {
         let mut state = shared.lock();
         match ResultKind::from_code(h.kind) {
             Some(ResultKind::Hello) => {
+                // One this pool spawned pinned: the core it runs on, for `submit`.
+                let core =
+                    state.children.iter().find(|(child, _)| child.id() == h.evaluator).and_then(|&(_, core)| core);
                 // Once per evaluator (a hand-started one repeats its hello until it hears from
                 // a learner).
                 if let std::collections::btree_map::Entry::Vacant(slot) = state.evaluators.entry(h.evaluator) {
                     match attach(shared, h.evaluator) {
                         Ok(outbox) => {
-                            slot.insert(Attached { load: 0, outbox: Arc::new(outbox) });
+                            slot.insert(Attached { load: 0, core, outbox: Arc::new(outbox) });
                         }
                         Err(e) => {
                             log_line(&format!("stepstone: evaluator {}: cannot open its inbox: {e}", h.evaluator))
@@ -753,7 +758,6 @@ impl PoolSession {
                 // 10.4 us over lines the other core read last, and read there in 9.2 us. The
                 // one batch of slack took the end-to-end bench's 2-over-1 from 1.60-1.77 to
                 // 1.80-1.89 in three pairs of runs.)
-                let core_of = |pid: u32| state.children.iter().find(|(c, _)| c.id() == pid).and_then(|(_, core)| *core);
                 let here = current_cpu();
                 let queue = shared.options.sizing.queue;
                 let least = state
@@ -761,7 +765,7 @@ impl PoolSession {
                     .iter()
                     .filter(|(_, attached)| attached.load + 1 < queue)
                     .min_by_key(|&(&pid, attached)| {
-                        let local = here.is_some() && core_of(pid) == here;
+                        let local = here.is_some() && attached.core == here;
                         (if local { attached.load.saturating_sub(1) } else { attached.load }, !local, pid)
                     })
                     .map(|(pid, _)| *pid);

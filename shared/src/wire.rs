@@ -32,7 +32,8 @@ pub struct BatchHeader {
     pub version: u32,
     pub batch_id: u64,
     pub world_id: u64,
-    /// The evaluator (its process id) that is to evaluate this batch.
+    /// The evaluator (its process id) whose inbox the batch is sent to: the inbox is the
+    /// address, this is informational (logs, tests).
     pub target: u32,
     pub learner_pid: u32,
     /// First team of this part within the learner's batch (informational).
@@ -45,7 +46,7 @@ pub struct BatchHeader {
     pub reserved: u32,
 }
 
-/// `BatchHeader::reward_kind` of a batch that tells its target to exit (`target` 0: all).
+/// `BatchHeader::reward_kind` of a batch that tells the evaluator of its inbox to exit.
 pub const SHUTDOWN: u32 = 0xFFFF;
 
 /// A world: the domain config and the seed it is drawn from.

@@ -135,7 +135,8 @@ impl EvaluationPlan {
         pool.wait_for_evaluators(processes, std::time::Duration::from_secs(20))
             .map_err(|e| Failure::runtime(format!("{e:#}")))?;
         let capped = if processes < self.workers {
-            format!(" (one per CPU, at most {processes}: the services are sized for {processes})")
+            let max = stepstone_shared::wire::DEFAULT_SIZING.max_evaluators;
+            format!(" (one per CPU, at most {max}: the services are sized for {max})")
         } else {
             String::new()
         };
