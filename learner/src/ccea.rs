@@ -52,8 +52,11 @@ pub struct GenerationStats {
     pub calls_to_g: u64,
     /// Running sum of G evaluations the implementation really computed.
     pub g_computed: u64,
-    /// G of the team of each pool's fittest policy.
-    pub performance: f64,
+    /// G of the team of each pool's fittest policy, where the generation was measured
+    /// (`Trial::step(true)`; the runner measures the generations it records). That team is
+    /// one more evaluation, a whole lane group's rollout for one team (a generation's batch is
+    /// two): measured every generation, `stepstone run fig5.3` took about 1.35 times as long.
+    pub performance: Option<f64>,
     /// Mean `c_i` over every agent evaluation of the generation (D++ only).
     pub mean_c: Option<f64>,
 }
@@ -321,8 +324,9 @@ impl<'a> Trial<'a> {
     }
 
     /// Runs one generation: form teams of parents and offspring (written straight into the
-    /// evaluation's memory), evaluate, measure the champion team, select the next parents.
-    pub fn step(&mut self) -> anyhow::Result<GenerationStats> {
+    /// evaluation's memory), evaluate, measure the champion team if `measure` (see
+    /// [`GenerationStats::performance`]), select the next parents.
+    pub fn step(&mut self, measure: bool) -> anyhow::Result<GenerationStats> {
         let g = self.generation;
         if let Some(plan) = self.failures
             && g >= plan.generation
@@ -346,14 +350,7 @@ impl<'a> Trial<'a> {
                 c_sum += outcome.c as u64;
             }
         }
-        let nw = self.population.n_weights;
-        for j in 0..n {
-            let fitness = &self.fitness[j];
-            let best = (0..2 * k).fold(0, |b, m| if fitness[m] > fitness[b] { m } else { b });
-            self.population.write_member_kept(g, j, best, &mut self.champion[j * nw..(j + 1) * nw]);
-        }
-        self.session.evaluate(&self.champion, &self.failed, RewardKind::G, &mut self.champion_out)?;
-        let performance = self.champion_out[0].g as f64;
+        let performance = if measure { Some(self.measure_champion(g)?) } else { None };
         let mut rng = stream_rng(self.seed, Stream::Selection, g as u64);
         let survivors: Vec<Vec<usize>> =
             self.fitness.iter().map(|f| select(f, k, self.params.epsilon, &mut rng)).collect();
@@ -368,7 +365,22 @@ impl<'a> Trial<'a> {
         })
     }
 
-    /// The champion team of the last generation (`n_rovers x n_weights`).
+    /// Builds the champion team of generation `g` (each pool's fittest member of this
+    /// generation) and returns its G. Not counted in the calls to G: it measures the learner,
+    /// it is not part of its learning.
+    fn measure_champion(&mut self, g: u32) -> anyhow::Result<f64> {
+        let (n, k, nw) = (self.n_rovers, self.population.parents, self.population.n_weights);
+        for j in 0..n {
+            let fitness = &self.fitness[j];
+            let best = (0..2 * k).fold(0, |b, m| if fitness[m] > fitness[b] { m } else { b });
+            self.population.write_member_kept(g, j, best, &mut self.champion[j * nw..(j + 1) * nw]);
+        }
+        self.session.evaluate(&self.champion, &self.failed, RewardKind::G, &mut self.champion_out)?;
+        Ok(self.champion_out[0].g as f64)
+    }
+
+    /// The champion team of the last measured generation (`n_rovers x n_weights`; zeros
+    /// before the first).
     pub fn champion(&self) -> &[f32] {
         &self.champion
     }

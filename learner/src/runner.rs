@@ -99,12 +99,19 @@ impl Recorder {
         Recorder { points: Vec::new(), length, every, c_sum: 0.0, c_count: 0 }
     }
 
-    fn observe(&mut self, step: u32, calls_to_g: u64, performance: f64, mean_c: Option<f64>) {
+    /// Whether step `step` is recorded: its performance is to be measured.
+    fn wants(&self, step: u32) -> bool {
+        recorded(step, self.length, self.every)
+    }
+
+    /// Takes a step's numbers; a step with its performance (one [`Recorder::wants`]) is a
+    /// point of the curve.
+    fn observe(&mut self, step: u32, calls_to_g: u64, performance: Option<f64>, mean_c: Option<f64>) {
         if let Some(c) = mean_c {
             self.c_sum += c;
             self.c_count += 1;
         }
-        if recorded(step, self.length, self.every) {
+        if let Some(performance) = performance {
             let mean_c = mean_c.map(|_| self.c_sum / self.c_count as f64);
             (self.c_sum, self.c_count) = (0.0, 0);
             self.points.push(Point { step, calls_to_g, performance, mean_c });
@@ -132,7 +139,7 @@ pub fn run_unit(
                 if stop.load(Ordering::Relaxed) {
                     return Ok(None);
                 }
-                let stats = trial.step()?;
+                let stats = trial.step(recorder.wants(s))?;
                 g_computed = stats.g_computed;
                 recorder.observe(s, stats.calls_to_g, stats.performance, stats.mean_c);
             }
@@ -162,7 +169,8 @@ pub fn run_unit(
                     return Ok(None);
                 }
                 let stats = trial.step();
-                recorder.observe(s, stats.calls_to_g, stats.performance, stats.mean_c);
+                let performance = recorder.wants(s).then_some(stats.performance);
+                recorder.observe(s, stats.calls_to_g, performance, stats.mean_c);
             }
             Ok(Some(TrialRecord { unit, points: recorder.points, g_computed: None, path: None }))
         }

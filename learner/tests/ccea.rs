@@ -77,7 +77,7 @@ fn every_policy_is_evaluated_exactly_once_per_generation() {
     let (n, nw, k) = (4, domain().n_weights(), 5);
     for g in 0..3u32 {
         let before = t.population.clone();
-        t.step().unwrap();
+        t.step(true).unwrap();
         let (batch, _, kind) = {
             let calls = calls.lock().unwrap();
             calls[calls.len() - 2].clone()
@@ -224,7 +224,7 @@ fn failures_start_at_their_generation_and_stay() {
     let calls: Calls = Arc::default();
     let mut t = trial(&params, Some(&plan), &calls);
     for _ in 0..6 {
-        t.step().unwrap();
+        t.step(true).unwrap();
     }
     let expected = failing_rovers(7, 4, 0.5);
     assert_eq!(expected.iter().filter(|&&f| f).count(), 2);
@@ -243,10 +243,46 @@ fn calls_to_g_accumulate_and_mean_c_is_reported() {
     let params = CceaParams { pool_size: 3, ..CceaParams::default() };
     let calls: Calls = Arc::default();
     let mut t = trial(&params, None, &calls);
-    let a = t.step().unwrap();
-    let b = t.step().unwrap();
+    let a = t.step(true).unwrap();
+    let b = t.step(true).unwrap();
     // 6 teams of 4 agents, each with c = 1: 4 logical calls per agent.
     assert_eq!(a.calls_to_g, 6 * 4 * 4);
     assert_eq!(b.calls_to_g, 2 * 6 * 4 * 4);
     assert_eq!(a.mean_c, Some(1.0));
+}
+
+#[test]
+fn an_unmeasured_generation_evaluates_no_champion_and_learns_the_same() {
+    let params = CceaParams { pool_size: 3, ..CceaParams::default() };
+    let (every, some): (Calls, Calls) = (Arc::default(), Arc::default());
+    let (mut a, mut b) = (trial(&params, None, &every), trial(&params, None, &some));
+    let (n, nw) = (4, domain().n_weights());
+    for g in 0..6u32 {
+        let measure = g % 3 == 2;
+        let calls_before = some.lock().unwrap().len();
+        let (x, y) = (a.step(true).unwrap(), b.step(measure).unwrap());
+        // The champion's evaluation is the only difference: one G call of one team.
+        let added: Vec<_> = some.lock().unwrap()[calls_before..].iter().map(|(w, _, k)| (w.len(), *k)).collect();
+        let champion = [(n * nw, RewardKind::G)];
+        assert_eq!(&added[1..], if measure { &champion[..] } else { &[] }, "generation {g}");
+        assert_eq!(y.performance.is_some(), measure, "generation {g}");
+        if measure {
+            assert_eq!(y.performance, x.performance, "generation {g}");
+            assert_eq!(bits(b.champion()), bits(a.champion()), "generation {g}");
+        }
+        assert!(x.performance.is_some());
+        assert_eq!((x.calls_to_g, x.g_computed, x.mean_c), (y.calls_to_g, y.g_computed, y.mean_c));
+        // The same batches, so the same parents next.
+        assert_eq!(every.lock().unwrap().last().map(|c| c.2), Some(RewardKind::G));
+        for j in 0..n {
+            for m in 0..params.pool_size as usize {
+                assert_eq!(bits(a.population.parent(m, j)), bits(b.population.parent(m, j)), "generation {g}");
+            }
+        }
+    }
+    let batches = |calls: &Calls| {
+        calls.lock().unwrap().iter().filter(|c| c.2 == RewardKind::Dpp).map(|c| bits(&c.0)).collect::<Vec<_>>()
+    };
+    assert_eq!(batches(&every), batches(&some));
+    assert_eq!((every.lock().unwrap().len(), some.lock().unwrap().len()), (12, 8));
 }
