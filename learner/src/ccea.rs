@@ -8,11 +8,12 @@
 
 use rand::RngExt;
 use rand::seq::SliceRandom;
-use rand_distr::{Distribution, Normal, StandardNormal};
+use rand_distr::StandardNormal;
 use stepstone_shared::rng::{Stream, stream_rng};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 use crate::eval::Session;
+use crate::mutation::Mutation;
 
 /// The learner's parameters (SPEC section 5 defaults in [`CceaParams::default`]).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -65,7 +66,8 @@ pub struct GenerationStats {
 /// so it is the same wherever it is written: straight into the batch being evaluated, the
 /// champion team, the next parents. Children written into the batch are also kept (a copy,
 /// `children`) until the generation ends, so the champion and the next parents take them
-/// from there instead of drawing the mutation again (it is the learner's largest cost).
+/// from there instead of drawing the mutation again (it is the learner's largest cost; the
+/// batch's are drawn together, see [`crate::mutation::mutate_all`]).
 #[derive(Clone, Debug)]
 pub struct Population {
     pub n_pools: usize,
@@ -122,22 +124,25 @@ impl Population {
 
     /// Writes member `member` (`0..2k`) of pool `j` in generation `generation` into `dst`:
     /// a parent as it is, or a child: its parent with each weight perturbed by `N(0, sigma)`
-    /// with probability `rate`, from the child's own stream.
+    /// with probability `rate`, from the child's own stream (the reference
+    /// [`crate::mutation::mutate`]).
     pub fn write_member(&self, generation: u32, j: usize, member: usize, dst: &mut [f32]) {
         let k = self.parents;
         let parent = member % k;
         dst.copy_from_slice(self.parent(parent, j));
         if member >= k {
-            let index = ((generation as u64) << 32) | (j * k + parent) as u64;
-            let mut rng = stream_rng(self.seed, Stream::Mutation, index);
-            let normal = Normal::new(0.0f64, self.sigma).expect("validated sigma");
-            let mutated = Below::new(self.rate);
-            for w in dst.iter_mut() {
-                if mutated.draw(&mut rng) {
-                    *w += normal.sample(&mut rng) as f32;
-                }
-            }
+            crate::mutation::mutate(&self.mutation(), self.child_stream(generation, j, parent), dst);
         }
+    }
+
+    /// The mutation this population's children get.
+    fn mutation(&self) -> Mutation {
+        Mutation::new(self.seed, self.rate, self.sigma).expect("validated sigma")
+    }
+
+    /// The mutation stream of parent `parent`'s child in pool `j` in generation `generation`.
+    fn child_stream(&self, generation: u32, j: usize, parent: usize) -> u64 {
+        ((generation as u64) << 32) | (j * self.parents + parent) as u64
     }
 
     /// As [`Population::write_member`], the same numbers, with children kept: a child written
@@ -148,10 +153,7 @@ impl Population {
             dst.copy_from_slice(self.parent(member, j));
             return;
         }
-        if self.children_of != Some(generation) {
-            self.kept.fill(false);
-            self.children_of = Some(generation);
-        }
+        self.keep_generation(generation);
         let slot = (member - k) * self.n_pools + j;
         let at = slot * self.n_weights..(slot + 1) * self.n_weights;
         if self.kept[slot] {
@@ -160,6 +162,14 @@ impl Population {
             self.write_member(generation, j, member, dst);
             self.children[at].copy_from_slice(dst);
             self.kept[slot] = true;
+        }
+    }
+
+    /// Makes `children` hold `generation`'s children (none kept yet when it held others).
+    fn keep_generation(&mut self, generation: u32) {
+        if self.children_of != Some(generation) {
+            self.kept.fill(false);
+            self.children_of = Some(generation);
         }
     }
 
@@ -176,12 +186,33 @@ impl Population {
     }
 
     /// Writes teams `first..` of a generation (`dst` holds whole teams) in team-major order.
+    /// The children not kept yet are mutated where they are written, together
+    /// ([`crate::mutation::mutate_all`]), then kept.
     pub fn write_teams(&mut self, generation: u32, order: &[Vec<usize>], first: usize, dst: &mut [f32]) {
-        let (n, nw) = (self.n_pools, self.n_weights);
+        let (n, nw, k) = (self.n_pools, self.n_weights, self.parents);
+        self.keep_generation(generation);
+        // Each child drawn here: where it is written, its stream, its slot in `children`.
+        let mut fresh: Vec<(&mut [f32], u64)> = Vec::new();
+        let mut slots = Vec::new();
         for (t, team) in dst.chunks_exact_mut(n * nw).enumerate() {
-            for (j, slot) in team.chunks_exact_mut(nw).enumerate() {
-                self.write_member_kept(generation, j, order[j][first + t], slot);
+            for (j, place) in team.chunks_exact_mut(nw).enumerate() {
+                let member = order[j][first + t];
+                let slot = member.checked_sub(k).map(|c| c * n + j);
+                match slot {
+                    Some(slot) if self.kept[slot] => place.copy_from_slice(&self.children[slot * nw..(slot + 1) * nw]),
+                    Some(slot) => {
+                        place.copy_from_slice(self.parent(member - k, j));
+                        fresh.push((place, self.child_stream(generation, j, member - k)));
+                        slots.push(slot);
+                    }
+                    None => place.copy_from_slice(self.parent(member, j)),
+                }
             }
+        }
+        crate::mutation::mutate_all(&self.mutation(), &mut fresh);
+        for ((weights, _), slot) in fresh.iter().zip(slots) {
+            self.children[slot * nw..(slot + 1) * nw].copy_from_slice(weights);
+            self.kept[slot] = true;
         }
     }
 
@@ -206,29 +237,6 @@ impl Population {
 /// below `p * 2^53` (exact too: a power of two), that is below its ceiling. The compare then
 /// needs no conversion and multiplication, and the branch on it resolves sooner: at the
 /// default rate it is taken for one weight in ten, at random, so it is often mispredicted.
-#[derive(Clone, Copy, Debug)]
-struct Below {
-    threshold: u64,
-}
-
-impl Below {
-    fn new(p: f64) -> Below {
-        // `as` saturates: 0 for a negative `p` (never below), 2^53 for `p = 1` (always).
-        Below { threshold: (p * (1u64 << 53) as f64).ceil() as u64 }
-    }
-
-    #[inline(always)]
-    fn draw<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> bool {
-        self.of(rng.random::<u64>())
-    }
-
-    /// The answer for the draw `x`.
-    #[inline(always)]
-    fn of(&self, x: u64) -> bool {
-        (x >> 11) < self.threshold
-    }
-}
-
 /// Epsilon-greedy selection of `k` of the members with fitness `fitness` (SPEC section 5):
 /// `k` times, with probability `1 - epsilon` the fittest remaining member (the lowest index
 /// among ties), else a uniformly random remaining one.
@@ -392,41 +400,5 @@ impl<'a> Trial<'a> {
 
     pub fn session(&self) -> &dyn Session {
         self.session.as_ref()
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// rand's `f64` of a draw `x`, as `Below` takes it.
-    fn unit(x: u64) -> f64 {
-        (x >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// `Below` answers as `random::<f64>() < p` for the same draw: rand's `f64` is the one
-    /// `Below` assumes (a later rand that made it otherwise fails here), and the integer
-    /// compare agrees with the float one on both sides of every threshold, for thresholds on
-    /// the `2^-53` grid (where a strict compare off by one would show) and off it.
-    #[test]
-    fn below_answers_as_the_float_compare() {
-        let mut rng = stream_rng(7, Stream::Mutation, 1);
-        for _ in 0..1000 {
-            let (mut a, mut b) = (rng.clone(), rng.clone());
-            assert_eq!(a.random::<f64>(), unit(b.random::<u64>()));
-            rng.random::<u64>();
-        }
-        let grid = |k: u64| k as f64 / (1u64 << 53) as f64;
-        let ps = [0.0, 0.1, 0.25, 0.5, 0.9, 1.0 - grid(1), 1.0, 1.5, -0.1, f64::NAN, 1e-300, grid(1), grid(12_345)];
-        for p in ps {
-            let below = Below::new(p);
-            let t = below.threshold;
-            let near = [t.saturating_sub(1), t, t + 1].into_iter().filter(|&m| m < 1 << 53);
-            let xs: Vec<u64> =
-                near.flat_map(|m| [m << 11, m << 11 | 0x7FF]).chain((0..20_000).map(|_| rng.random::<u64>())).collect();
-            for x in xs {
-                assert_eq!(below.of(x), unit(x) < p, "p = {p:e}, x = {x:#x}");
-            }
-        }
     }
 }

@@ -9,6 +9,7 @@ pub mod eval;
 pub mod experiment;
 pub mod failure;
 pub mod ipc;
+pub mod mutation;
 pub mod output;
 pub mod plots;
 pub mod results;

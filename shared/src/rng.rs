@@ -42,8 +42,24 @@ pub fn mix64(mut z: u64) -> u64 {
 /// The generator of `stream` for the trial seeded `seed`; `index` separates sub-streams (for
 /// example one per generation) without any of them depending on how many were drawn before.
 pub fn stream_rng(seed: u64, stream: Stream, index: u64) -> StreamRng {
-    let key = mix64(mix64(mix64(seed) ^ stream as u64) ^ index);
-    StreamRng::seed_from_u64(key)
+    StreamRng::seed_from_u64(stream_key(seed, stream, index))
+}
+
+fn stream_key(seed: u64, stream: Stream, index: u64) -> u64 {
+    mix64(mix64(mix64(seed) ^ stream as u64) ^ index)
+}
+
+/// The state words of [`stream_rng`]'s generator, for code that runs xoshiro256++ itself
+/// (several streams in SIMD lanes): `seed_from_u64` fills the state with SplitMix64's first
+/// four outputs from the key. A test checks that a generator from these words gives the same
+/// draws.
+pub fn stream_state(seed: u64, stream: Stream, index: u64) -> [u64; 4] {
+    let mut split = rand_xoshiro::SplitMix64::seed_from_u64(stream_key(seed, stream, index));
+    let mut state = [0; 4];
+    for word in &mut state {
+        *word = rand::Rng::next_u64(&mut split);
+    }
+    state
 }
 
 /// The seed of trial `trial` of an experiment seeded `experiment_seed`.
@@ -67,5 +83,21 @@ mod tests {
         assert_ne!(a, c);
         assert_ne!(a, d);
         assert_ne!(trial_seed(1, 0), trial_seed(1, 1));
+    }
+
+    #[test]
+    fn stream_state_is_the_generators_state() {
+        for (seed, stream, index) in
+            [(7, Stream::Mutation, 0), (0, Stream::World, 1 << 40), (u64::MAX, Stream::Init, 3)]
+        {
+            let mut bytes = [0u8; 32];
+            for (b, w) in bytes.chunks_exact_mut(8).zip(stream_state(seed, stream, index)) {
+                b.copy_from_slice(&w.to_le_bytes());
+            }
+            let (mut a, mut b) = (stream_rng(seed, stream, index), StreamRng::from_seed(bytes));
+            for _ in 0..100 {
+                assert_eq!(a.next_u64(), b.next_u64());
+            }
+        }
     }
 }
