@@ -232,11 +232,6 @@ impl Population {
     }
 }
 
-/// `rng.random::<f64>() < p`, the same answer from the same one `u64`, in integers. rand's
-/// `f64` is `(x >> 11) * 2^-53`, exactly, so it is below `p` when the integer `x >> 11` is
-/// below `p * 2^53` (exact too: a power of two), that is below its ceiling. The compare then
-/// needs no conversion and multiplication, and the branch on it resolves sooner: at the
-/// default rate it is taken for one weight in ten, at random, so it is often mispredicted.
 /// Epsilon-greedy selection of `k` of the members with fitness `fitness` (SPEC section 5):
 /// `k` times, with probability `1 - epsilon` the fittest remaining member (the lowest index
 /// among ties), else a uniformly random remaining one.

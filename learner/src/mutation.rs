@@ -5,7 +5,7 @@
 //! [`mutate`] is the plain one, a child at a time: a draw per weight, and a normal draw after
 //! each that mutates. It is the reference. [`mutate_all`] draws a generation's children
 //! together and gives the same bits: with AVX2, four children's xoshiro streams advance in
-//! the four 64-bit lanes of a register, [`AHEAD`] draws each, with a bit mask of the draws
+//! the four 64-bit lanes of a register, 128 draws each, with a bit mask of the draws
 //! that mutate; each child then jumps from one mutated weight to the next, and its normal
 //! draws read the same buffer (then the generator itself, past its end). One draw per weight
 //! is most of the mutation's time: writing a standard generation's 30 teams took 330 ns per
@@ -14,8 +14,11 @@
 use rand_distr::{Distribution, Normal};
 use stepstone_shared::rng::{Stream, stream_rng};
 
-/// Whether a draw `x` is below `p`, as rand's `random::<f64>() < p` from the same draw
-/// decides it (`f64` from the draw's top 53 bits), with one integer compare.
+/// `rng.random::<f64>() < p`, the same answer from the same one `u64`, in integers. rand's
+/// `f64` is `(x >> 11) * 2^-53`, exactly, so it is below `p` when the integer `x >> 11` is
+/// below `p * 2^53` (exact too: a power of two), that is below its ceiling. The compare then
+/// needs no conversion and multiplication, and the branch on it resolves sooner: at the
+/// default rate it is taken for one weight in ten, at random, so it is often mispredicted.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Below {
     pub(crate) threshold: u64,
@@ -42,7 +45,7 @@ impl Below {
 
 /// What a mutation draws: which weights, and by how much.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct Mutation {
+pub struct Mutation {
     pub(crate) seed: u64,
     pub(crate) rate: Below,
     pub(crate) normal: Normal<f64>,
@@ -50,14 +53,14 @@ pub(crate) struct Mutation {
 
 impl Mutation {
     /// `None` when `sigma` is not a valid standard deviation (the experiment checks it).
-    pub(crate) fn new(seed: u64, rate: f64, sigma: f64) -> Option<Mutation> {
+    pub fn new(seed: u64, rate: f64, sigma: f64) -> Option<Mutation> {
         Some(Mutation { seed, rate: Below::new(rate), normal: Normal::new(0.0, sigma).ok()? })
     }
 }
 
 /// Mutates `weights` (its parent's, on entry) from the stream `index` of
 /// [`Stream::Mutation`]: the reference.
-pub(crate) fn mutate(m: &Mutation, index: u64, weights: &mut [f32]) {
+pub fn mutate(m: &Mutation, index: u64, weights: &mut [f32]) {
     let mut rng = stream_rng(m.seed, Stream::Mutation, index);
     walk_plain(m, &mut rng, weights);
 }
@@ -72,7 +75,7 @@ fn walk_plain<R: rand::Rng>(m: &Mutation, rng: &mut R, weights: &mut [f32]) {
 
 /// [`mutate`] of every child: each is its weights (its parent's, on entry) and its stream.
 /// The same bits as [`mutate`] of each.
-pub(crate) fn mutate_all(m: &Mutation, children: &mut [(&mut [f32], u64)]) {
+pub fn mutate_all(m: &Mutation, children: &mut [(&mut [f32], u64)]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 checked just above.
