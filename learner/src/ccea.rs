@@ -197,15 +197,14 @@ impl Population {
         for (t, team) in dst.chunks_exact_mut(n * nw).enumerate() {
             for (j, place) in team.chunks_exact_mut(nw).enumerate() {
                 let member = order[j][first + t];
-                let slot = member.checked_sub(k).map(|c| c * n + j);
-                match slot {
-                    Some(slot) if self.kept[slot] => place.copy_from_slice(&self.children[slot * nw..(slot + 1) * nw]),
-                    Some(slot) => {
-                        place.copy_from_slice(self.parent(member - k, j));
-                        fresh.push((place, self.child_stream(generation, j, member - k)));
-                        slots.push(slot);
+                match member.checked_sub(k) {
+                    Some(parent) if !self.kept[parent * n + j] => {
+                        place.copy_from_slice(self.parent(parent, j));
+                        fresh.push((place, self.child_stream(generation, j, parent)));
+                        slots.push(parent * n + j);
                     }
-                    None => place.copy_from_slice(self.parent(member, j)),
+                    // A parent, or a child kept already.
+                    _ => self.write_member_kept(generation, j, member, place),
                 }
             }
         }

@@ -3,8 +3,8 @@
 //! child is the same numbers wherever and however it is drawn.
 //!
 //! [`mutate`] is the plain one, a child at a time: a draw per weight, and a normal draw after
-//! each that mutates. It is the reference. [`mutate_all`] draws a generation's children
-//! together and gives the same bits: with AVX2, four children's xoshiro streams advance in
+//! each that mutates. It is the reference. [`mutate_all`] draws the children a batch part
+//! writes together and gives the same bits: with AVX2, four children's xoshiro streams advance in
 //! the four 64-bit lanes of a register, 128 draws each, with a bit mask of the draws
 //! that mutate; each child then jumps from one mutated weight to the next, and its normal
 //! draws read the same buffer (then the generator itself, past its end). One draw per weight
