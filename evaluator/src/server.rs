@@ -93,7 +93,21 @@ fn log(message: &str) {
 }
 
 /// Serves until told to stop, until the learner is gone, or until SIGINT/SIGTERM.
+///
+/// The last process out of a run removes what is left of it: an evaluator whose learner was
+/// killed (whose files iceoryx2 does not remove) and that finds no live node on the run's
+/// prefix, once its own node is gone, removes the run's files.
 pub fn serve(options: &ServeOptions) -> Result<(), String> {
+    let names = ServiceNames::new(&options.service)?;
+    let served = serve_on(options, &names);
+    if let Err(e) = names.remove_files_if_unused() {
+        log(&format!("the run's files are left: {e}"));
+    }
+    served
+}
+
+/// [`serve`], with every port and the node dropped on return.
+fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> {
     if let Err(e) = lower_priority(options.nice) {
         log(&format!("{e}; running at the priority it was started with"));
     }
@@ -117,13 +131,12 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
             free >> 20
         ));
     }
-    let names = ServiceNames::new(&options.service)?;
     let config = names.config()?;
     let node = NodeBuilder::new().config(&config).create::<Ipc>().map_err(|e| format!("node: {e:?}"))?;
-    let links = Links::open(&node, &names, &options.sizing)?;
+    let links = Links::open(&node, names, &options.sizing)?;
     let me = std::process::id();
     // This evaluator's own inbox, ready before the hello that tells the learner of it.
-    let inbox = Links::inbox(&node, &names, &options.sizing, me)?;
+    let inbox = Links::inbox(&node, names, &options.sizing, me)?;
     let batches = inbox.batches.subscriber_builder().create().map_err(|e| format!("batch subscriber: {e:?}"))?;
     let worlds = links.worlds.subscriber_builder().create().map_err(|e| format!("world subscriber: {e:?}"))?;
     let results = links
@@ -161,7 +174,7 @@ pub fn serve(options: &ServeOptions) -> Result<(), String> {
                 if sessions.len() >= MAX_SESSION_NOTIFIERS {
                     sessions.clear();
                 }
-                let opened = Links::session_done(&node, &names, &options.sizing, world, false)
+                let opened = Links::session_done(&node, names, &options.sizing, world, false)
                     .and_then(|service| service.notifier_builder().create().map_err(|e| format!("{e:?}")));
                 if let Ok(notifier) = opened {
                     sessions.insert(world, notifier);

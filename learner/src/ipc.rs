@@ -32,7 +32,7 @@ use stepstone_evaluator::server::{SPAWNED_NICE, process_alive, shm_free_bytes};
 use stepstone_evaluator::{Kernel, Trajectory, World};
 use stepstone_shared::wire::{
     BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, SHUTDOWN, ServiceNames,
-    Sizing, VERSION, WORLD_BYTES, WORLD_LOANS, WireError, WorldHeader,
+    Sizing, VERSION, WORLD_BYTES, WORLD_LOANS, WireError, WorldHeader, find_run_files, remove_run_files,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -193,9 +193,7 @@ struct Cleanup(String);
 
 impl Drop for Cleanup {
     fn drop(&mut self) {
-        for path in files_of(&self.0) {
-            let _ = std::fs::remove_file(path);
-        }
+        remove_run_files(files_of(&self.0));
     }
 }
 
@@ -208,49 +206,17 @@ pub fn fresh_service_name() -> String {
 /// Removes shared-memory and iceoryx2 files left by stepstone runs whose learner is dead
 /// (their names start `stepstone_run-<pid>-`). Returns how many were removed.
 pub fn clean_stale_files() -> usize {
-    let mut removed = 0;
     let dead = |name: &str| -> bool {
         let Some(rest) = name.strip_prefix("stepstone_run-") else { return false };
         let pid: Option<u32> = rest.split('-').next().and_then(|p| p.parse().ok());
         pid.is_some_and(|pid| !process_alive(pid))
     };
-    fn walk(dir: &Path, dead: &dyn Fn(&str) -> bool, removed: &mut usize) {
-        let Ok(entries) = std::fs::read_dir(dir) else { return };
-        for entry in entries.flatten() {
-            let path = entry.path();
-            let name = entry.file_name().to_string_lossy().to_string();
-            if path.is_dir() {
-                walk(&path, dead, removed);
-            } else if dead(&name) && std::fs::remove_file(&path).is_ok() {
-                *removed += 1;
-            }
-        }
-    }
-    for dir in ["/dev/shm", "/tmp/iceoryx2"] {
-        walk(Path::new(dir), &dead, &mut removed);
-    }
-    removed
+    remove_run_files(find_run_files(&dead))
 }
 
-/// Files of one run's prefix that still exist.
+/// Files of one run's prefix that still exist ([`ServiceNames::files`]).
 pub fn files_of(service: &str) -> Vec<PathBuf> {
-    let prefix = format!("stepstone_{service}_");
-    let mut found = Vec::new();
-    fn walk(dir: &Path, prefix: &str, found: &mut Vec<PathBuf>) {
-        let Ok(entries) = std::fs::read_dir(dir) else { return };
-        for entry in entries.flatten() {
-            let path = entry.path();
-            if path.is_dir() {
-                walk(&path, prefix, found);
-            } else if entry.file_name().to_string_lossy().starts_with(prefix) {
-                found.push(path);
-            }
-        }
-    }
-    for dir in ["/dev/shm", "/tmp/iceoryx2"] {
-        walk(Path::new(dir), &prefix, &mut found);
-    }
-    found
+    ServiceNames { base: service.to_string() }.files()
 }
 
 /// The evaluator command: `options.executable`, `$STEPSTONE_EVALUATOR`, `stepstone-evaluator`

@@ -9,7 +9,7 @@ use stepstone::ipc::{PoolOptions, ProcessPool, files_of};
 use stepstone_evaluator::server::process_alive;
 use stepstone_shared::wire::{
     BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, ServiceNames, Sizing,
-    VERSION, WireError, WorldHeader, wait_for_notification,
+    VERSION, WireError, WorldHeader, remove_run_files, wait_for_notification,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -162,26 +162,16 @@ fn an_evaluator_killed_mid_run_loses_nothing() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-#[test]
-fn a_killed_learner_takes_its_evaluators_and_its_files_are_cleaned_at_the_next_start() {
+/// A learner running `exp` with 2 evaluator processes, its service name (which it logs) and
+/// its evaluators, once both have started.
+fn start_learner(exp: &Path, out: &Path) -> (Child, String, Vec<u32>) {
     use std::io::BufRead;
-    let dir = temp("kill-learner");
-    let exp = experiment(&dir, 100_000, 4);
     let mut child = stepstone()
-        .args([
-            "run",
-            exp.to_str().unwrap(),
-            "--out",
-            dir.join("out").to_str().unwrap(),
-            "--no-plots",
-            "--workers",
-            "2",
-        ])
+        .args(["run", exp.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots", "--workers", "2"])
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
     let learner = child.id();
-    // The learner logs its fresh service name.
     let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
     let service = loop {
         let line = lines.next().expect("the learner logs its service").unwrap();
@@ -191,15 +181,47 @@ fn a_killed_learner_takes_its_evaluators_and_its_files_are_cleaned_at_the_next_s
     };
     std::thread::spawn(move || for _ in lines {});
     wait_for("two evaluators", Duration::from_secs(20), || evaluator_children(learner).len() == 2);
-    let evaluators = evaluator_children(learner);
+    (child, service, evaluator_children(learner))
+}
+
+#[test]
+fn a_killed_learner_takes_its_evaluators_and_leaves_no_files() {
+    let dir = temp("kill-learner");
+    let exp = experiment(&dir, 100_000, 4);
+    let _starting = starts();
+    let (mut child, service, evaluators) = start_learner(&exp, &dir.join("out"));
     std::thread::sleep(Duration::from_millis(300));
-    // No other test starts a learner from here on (see `STARTS`).
-    let _alone = STARTS.write().unwrap_or_else(|e| e.into_inner());
+    assert!(!files_of(&service).is_empty());
     child.kill().unwrap();
     child.wait().unwrap();
     wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
-    // What the killed learner held is still there, until the next start cleans it.
-    assert!(!files_of(&service).is_empty(), "expected the killed learner's files to be left");
+    // The last evaluator out removed the killed learner's files and the rest of the run's,
+    // before it exited.
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn the_files_of_a_run_killed_whole_are_cleaned_at_the_next_start() {
+    let dir = temp("kill-run");
+    let exp = experiment(&dir, 100_000, 4);
+    // No other test starts a learner from here on (see `STARTS`).
+    let _alone = STARTS.write().unwrap_or_else(|e| e.into_inner());
+    let (mut child, service, evaluators) = start_learner(&exp, &dir.join("out"));
+    std::thread::sleep(Duration::from_millis(300));
+    // Everything at once, as in a crash: the learner stopped first, so that it neither sees
+    // nor replaces its evaluators.
+    let signal = |name: &str, pid: u32| {
+        assert!(Command::new("kill").args([name, &pid.to_string()]).status().unwrap().success());
+    };
+    signal("-STOP", child.id());
+    for &pid in &evaluators {
+        signal("-KILL", pid);
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    wait_for("the evaluators to be gone", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
+    assert!(!files_of(&service).is_empty(), "expected the killed run's files to be left");
     run_ok(&[
         "run",
         exp.to_str().unwrap(),
@@ -222,9 +244,7 @@ struct CleanFiles(String);
 
 impl Drop for CleanFiles {
     fn drop(&mut self) {
-        for path in files_of(&self.0) {
-            let _ = std::fs::remove_file(path);
-        }
+        remove_run_files(files_of(&self.0));
     }
 }
 

@@ -101,7 +101,5 @@ fn a_dead_server_fails_the_waiting_client_quickly() {
     assert!(start.elapsed() < Duration::from_secs(3));
     // A killed server cannot clean up; the next server under the name would. Tidy here.
     drop(client);
-    for path in stepstone::ipc::files_of(&service) {
-        let _ = std::fs::remove_file(path);
-    }
+    stepstone_shared::wire::remove_run_files(stepstone::ipc::files_of(&service));
 }

@@ -140,15 +140,43 @@ pub struct ServiceNames {
 }
 
 impl ServiceNames {
-    /// Names under `base`, which may use `[A-Za-z0-9_-]` only (it also names files).
+    /// Names under `base`, which may use `[A-Za-z0-9-]` only. It also names the files of the
+    /// run, after `stepstone_` and before a `_`: with no `_` in a name, no run's prefix begins
+    /// another's (`a` and `a_b` would share `stepstone_a_`, and the end of run `a` would remove
+    /// the files of `a_b`).
     pub fn new(base: &str) -> Result<ServiceNames, String> {
-        if base.is_empty()
-            || base.len() > 64
-            || !base.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-        {
-            return Err(format!("service name `{base}`: use 1 to 64 characters of [A-Za-z0-9_-]"));
+        if base.is_empty() || base.len() > 64 || !base.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') {
+            return Err(format!("service name `{base}`: use 1 to 64 characters of [A-Za-z0-9-]"));
         }
         Ok(ServiceNames { base: base.to_string() })
+    }
+
+    /// The files of this run's prefix that exist, in `/dev/shm` (the shared memory) and
+    /// `/tmp/iceoryx2` (the services' and nodes' records).
+    pub fn files(&self) -> Vec<std::path::PathBuf> {
+        let prefix = self.prefix();
+        find_run_files(&|name| name.starts_with(&prefix))
+    }
+
+    /// Removes this run's files if no live process has a node on its prefix: what a crash
+    /// left, or what iceoryx2 keeps after every node is gone (the 16-byte `global_mgmt`
+    /// counter of node ids). Returns how many files it removed (0 when a node is alive).
+    ///
+    /// A process that creates a node on the prefix between the check and the removal would
+    /// lose its files; runs have fresh names unless one is given by hand.
+    pub fn remove_files_if_unused(&self) -> Result<usize, String> {
+        let mut alive = 0;
+        Node::<Ipc>::list(&self.config()?, |state| {
+            if !matches!(state, NodeState::Dead(_)) {
+                alive += 1;
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| format!("listing the nodes of service {}: {e:?}", self.base))?;
+        if alive > 0 {
+            return Ok(0);
+        }
+        Ok(remove_run_files(self.files()))
     }
 
     pub fn name(&self, what: &str) -> String {
@@ -167,6 +195,52 @@ impl ServiceNames {
             iceoryx2::prelude::FileName::new(self.prefix().as_bytes()).map_err(|e| format!("{e:?}"))?;
         Ok(config)
     }
+}
+
+/// Where iceoryx2 keeps a run's files: the shared memory, and the records of its services and
+/// nodes (one directory per node under `nodes/`).
+pub const RUN_FILE_ROOTS: [&str; 2] = ["/dev/shm", "/tmp/iceoryx2"];
+
+/// The files under [`RUN_FILE_ROOTS`] whose names `pick` picks.
+pub fn find_run_files(pick: &dyn Fn(&str) -> bool) -> Vec<std::path::PathBuf> {
+    fn walk(dir: &std::path::Path, pick: &dyn Fn(&str) -> bool, found: &mut Vec<std::path::PathBuf>) {
+        let Ok(entries) = std::fs::read_dir(dir) else { return };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                walk(&path, pick, found);
+            } else if pick(&entry.file_name().to_string_lossy()) {
+                found.push(path);
+            }
+        }
+    }
+    let mut found = Vec::new();
+    for dir in RUN_FILE_ROOTS {
+        walk(std::path::Path::new(dir), pick, &mut found);
+    }
+    found
+}
+
+/// Removes `paths` (files of runs, as [`ServiceNames::files`] finds them), then each node
+/// directory under `/tmp/iceoryx2/nodes` that this leaves empty. Returns how many files it
+/// removed.
+pub fn remove_run_files(paths: Vec<std::path::PathBuf>) -> usize {
+    let nodes = std::path::Path::new(RUN_FILE_ROOTS[1]).join("nodes");
+    let mut removed = 0;
+    for path in &paths {
+        if std::fs::remove_file(path).is_ok() {
+            removed += 1;
+        }
+    }
+    for path in &paths {
+        if let Some(dir) = path.parent()
+            && dir.parent() == Some(nodes.as_path())
+        {
+            // Fails, and leaves it, unless it is empty.
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
+    removed
 }
 
 /// How big the services are. Both sides must agree: they use [`DEFAULT_SIZING`] unless both
@@ -460,12 +534,42 @@ mod tests {
     }
 
     #[test]
+    fn removing_a_runs_files_removes_the_node_directories_it_empties_and_no_other() {
+        let names = ServiceNames::new(&format!("wire-test-{}", std::process::id())).unwrap();
+        let nodes = std::path::Path::new(RUN_FILE_ROOTS[1]).join("nodes");
+        let (emptied, shared) =
+            (nodes.join(format!("9{}1", std::process::id())), nodes.join(format!("9{}2", std::process::id())));
+        let other = shared.join("stepstone_another-run_node.details");
+        for dir in [&emptied, &shared] {
+            std::fs::create_dir_all(dir).unwrap();
+            std::fs::write(dir.join(format!("{}node.details", names.prefix())), b"x").unwrap();
+        }
+        std::fs::write(&other, b"x").unwrap();
+        std::fs::write(format!("/dev/shm/{}1.data", names.prefix()), b"x").unwrap();
+        assert_eq!(names.files().len(), 3);
+        assert_eq!(remove_run_files(names.files()), 3);
+        assert!(names.files().is_empty());
+        assert!(!emptied.exists());
+        assert!(other.exists());
+        std::fs::remove_dir_all(&shared).unwrap();
+    }
+
+    #[test]
     fn names_are_checked_and_isolated() {
-        assert!(ServiceNames::new("run-1_a").is_ok());
+        assert!(ServiceNames::new("run-1-a").is_ok());
+        assert!(ServiceNames::new("run-1_a").is_err());
         assert!(ServiceNames::new("a/b").is_err());
         assert!(ServiceNames::new("").is_err());
         assert_ne!(ServiceNames::new("a").unwrap().prefix(), ServiceNames::new("b").unwrap().prefix());
         assert!(ServiceNames::new("x").unwrap().config().is_ok());
+        // No run's files are another's: no prefix begins another (`a_b` is refused).
+        let names = ["a", "a-b", "a-", "ab", "b", "run-1", "run-12", "run-1-2"];
+        for x in names {
+            for y in names {
+                let (px, py) = (ServiceNames::new(x).unwrap().prefix(), ServiceNames::new(y).unwrap().prefix());
+                assert_eq!(py.starts_with(&px), x == y, "{px} {py}");
+            }
+        }
     }
 }
 

@@ -47,9 +47,7 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
 type Evaluate<'a> = dyn FnMut(&[f32], RewardKind, &mut [AgentOutcome]) -> anyhow::Result<()> + 'a;
 
 fn remove_files(service: &str) {
-    for path in crate::ipc::files_of(service) {
-        let _ = std::fs::remove_file(path);
-    }
+    stepstone_shared::wire::remove_run_files(crate::ipc::files_of(service));
 }
 
 /// The service loop; returns on SIGINT or SIGTERM.
@@ -57,16 +55,7 @@ pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Ev
     let config = names.config()?;
     // A server that crashed under this name left files behind; with no live node on the
     // prefix, nobody uses them.
-    let mut alive = 0;
-    let _ = Node::<ipc::Service>::list(&config, |state| {
-        if matches!(state, NodeState::Alive(_)) {
-            alive += 1;
-        }
-        CallbackProgression::Continue
-    });
-    if alive == 0 {
-        remove_files(&names.base);
-    }
+    names.remove_files_if_unused()?;
     let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| format!("node: {e:?}"))?;
     let name = |what: &str| -> Result<ServiceName, String> {
         names.name(what).as_str().try_into().map_err(|e| format!("service name: {e:?}"))
