@@ -31,6 +31,21 @@ pub struct ServeOptions {
     /// The nice value to run at (0: as started). The learner starts its evaluators at
     /// [`SPAWNED_NICE`]: see there.
     pub nice: u8,
+    /// A world no batch has used for this long is forgotten ([`FORGET_WORLDS_AFTER`]).
+    pub forget_after: Duration,
+}
+
+/// How long an evaluator keeps a world no batch uses. A run sends one world per trial, and
+/// each kept world holds an evaluator and its buffers (about 100 KB at the standard setting;
+/// a process that kept every world of a 3000-trial run grew to 300 MB). A batch for a
+/// forgotten world is answered `UnknownWorld`, and its session publishes the world again: a
+/// world forgotten too early costs a round trip and a rebuild, never a different result.
+pub const FORGET_WORLDS_AFTER: Duration = Duration::from_secs(2);
+
+/// A world's evaluator, and when a batch last used it.
+struct Kept {
+    evaluator: Evaluator,
+    used: Instant,
 }
 
 /// The nice value `stepstone` starts its evaluator processes at. Evaluators compute for as long
@@ -196,7 +211,7 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
     };
     send(hello)?;
     announce(None);
-    let mut evaluators: HashMap<u64, Evaluator> = HashMap::new();
+    let mut evaluators: HashMap<u64, Kept> = HashMap::new();
     let mut learner = options.parent_pid;
     let mut last_check = Instant::now();
     let mut last_hello = Instant::now();
@@ -249,7 +264,9 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
             let outcome = match verdict {
                 Err(error) => Err(error),
                 Ok(kind) => {
-                    let evaluator = evaluators.get_mut(&h.world_id).expect("checked");
+                    let kept = evaluators.get_mut(&h.world_id).expect("checked");
+                    kept.used = Instant::now();
+                    let evaluator = &mut kept.evaluator;
                     let payload = sample.payload();
                     let weights_len = payload.len() - h.agents_per_team as usize;
                     failed.clear();
@@ -272,10 +289,17 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
                     send_filled(header, agents, &mut evaluate)?
                 }
             };
+            if let Some(kept) = evaluators.get_mut(&h.world_id) {
+                kept.used = Instant::now();
+            }
             match outcome {
                 Ok(()) => announce(Some(h.world_id)),
                 Err(error) => {
-                    log(&format!("batch {}: rejected: {error}", h.batch_id));
+                    // Not a fault: a world this process has not received yet (it attached
+                    // late) or has forgotten; the session publishes it again.
+                    if error != WireError::UnknownWorld {
+                        log(&format!("batch {}: rejected: {error}", h.batch_id));
+                    }
                     let header = ResultHeader {
                         batch_id: h.batch_id,
                         kind: ResultKind::Error as u32,
@@ -298,6 +322,7 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
                 break;
             }
             node.try_cleanup_dead_nodes();
+            evaluators.retain(|_, kept| kept.used.elapsed() < options.forget_after);
             // Said once: with no learner listening on the service, a mistyped name (or the
             // name of a `stepstone serve`, whose own evaluators are on a service of their
             // own) would otherwise look like an evaluator at work.
@@ -333,7 +358,7 @@ type WorldSubscriber = iceoryx2::port::subscriber::Subscriber<Ipc, [u8], stepsto
 /// Takes every world sample waiting: builds its evaluator, learns the learner's pid.
 fn drain_worlds(
     worlds: &WorldSubscriber,
-    evaluators: &mut HashMap<u64, Evaluator>,
+    evaluators: &mut HashMap<u64, Kept>,
     learner: &mut Option<u32>,
     kernel: Kernel,
 ) {
@@ -348,7 +373,7 @@ fn drain_worlds(
             Ok(domain) => {
                 evaluators.entry(h.world_id).or_insert_with(|| {
                     let evaluator = Evaluator::for_seed(&domain, h.seed);
-                    evaluator.clone().with_kernel(kernel).unwrap_or(evaluator)
+                    Kept { evaluator: evaluator.clone().with_kernel(kernel).unwrap_or(evaluator), used: Instant::now() }
                 });
             }
             Err(e) => log(&format!("world {}: rejected: {e}", h.world_id)),
@@ -360,7 +385,7 @@ fn drain_worlds(
 }
 
 /// Checks a batch sample against its header and the known worlds.
-fn check(h: &BatchHeader, payload: &[f32], evaluators: &HashMap<u64, Evaluator>) -> Result<RewardKind, WireError> {
+fn check(h: &BatchHeader, payload: &[f32], evaluators: &HashMap<u64, Kept>) -> Result<RewardKind, WireError> {
     if h.magic != MAGIC {
         return Err(WireError::BadMagic);
     }
@@ -368,8 +393,7 @@ fn check(h: &BatchHeader, payload: &[f32], evaluators: &HashMap<u64, Evaluator>)
         return Err(WireError::BadVersion);
     }
     let kind = RewardKind::from_code(h.reward_kind).ok_or(WireError::BadKind)?;
-    let evaluator = evaluators.get(&h.world_id).ok_or(WireError::UnknownWorld)?;
-    let domain = evaluator.domain();
+    let domain = evaluators.get(&h.world_id).ok_or(WireError::UnknownWorld)?.evaluator.domain();
     if h.agents_per_team as usize != domain.n_rovers() || h.weights_per_agent as usize != domain.n_weights() {
         return Err(WireError::WrongShape);
     }

@@ -281,6 +281,11 @@ impl RawLearner {
     /// Opens the services of a run named after `name` and this process, starts the evaluator
     /// and waits for its hello.
     fn start(name: &str) -> RawLearner {
+        RawLearner::start_with(name, &[])
+    }
+
+    /// [`RawLearner::start`], with more arguments for the evaluator.
+    fn start_with(name: &str, args: &[&str]) -> RawLearner {
         let service = format!("{name}-{}", std::process::id());
         let clean = CleanFiles(service.clone());
         let service = service.as_str();
@@ -290,6 +295,7 @@ impl RawLearner {
         let results = links.results.subscriber_builder().create().unwrap();
         let evaluator = Command::new(evaluator_exe())
             .args(["--service", service, "--parent", &std::process::id().to_string()])
+            .args(args)
             .stderr(Stdio::piped())
             .spawn()
             .unwrap();
@@ -406,6 +412,40 @@ fn malformed_samples_get_error_results_and_the_evaluator_keeps_serving() {
     assert_eq!(h.kind, ResultKind::Outcomes as u32);
     assert_eq!(outcomes.len(), 6);
     assert!(outcomes.iter().all(|o| o.g_calls >= 3));
+}
+
+#[test]
+fn an_unused_world_is_forgotten_and_served_again_once_sent_again() {
+    let _starts = starts();
+    let raw = RawLearner::start_with("forget", &["--forget-worlds-after", "1"]);
+    let (batches, wake, _inbox) = raw.inbox();
+    let domain = Domain::from_toml("coupling = 2\nrovers = [3]\npois = 4\nhidden = 2").unwrap();
+    let len = 2 * 3 * domain.n_weights() + 3;
+    let send = |batch_id: u64| {
+        let sample = batches.loan_slice_uninit(len).unwrap();
+        let mut sample = sample.write_from_slice(&vec![0.25; len]);
+        *sample.user_header_mut() = batch_header(&domain, 9, 2, raw.evaluator.id(), batch_id);
+        sample.send().unwrap();
+        wake.notify().unwrap();
+        raw.answer(batch_id)
+    };
+    let world = raw.send_world(&domain, 9);
+    let (first, outcomes) = send(1);
+    assert_eq!(first.kind, ResultKind::Outcomes as u32);
+    // Used again within the time, it is kept.
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(send(2).0.kind, ResultKind::Outcomes as u32);
+    // Unused for longer (the evaluator looks every 250 ms), it is forgotten.
+    std::thread::sleep(Duration::from_millis(2000));
+    let (forgotten, _) = send(3);
+    assert_eq!(forgotten.kind, ResultKind::Error as u32);
+    assert_eq!(WireError::from_code(forgotten.error), WireError::UnknownWorld);
+    // Sent again, it is the same world: the same outcomes.
+    drop(world);
+    let _world = raw.send_world(&domain, 9);
+    let (again, outcomes_again) = send(4);
+    assert_eq!(again.kind, ResultKind::Outcomes as u32);
+    assert_eq!(outcomes, outcomes_again);
 }
 
 /// Leaves the state a drain that races two notifications can leave behind: the listener's

@@ -113,7 +113,7 @@ pub enum WireError {
     BadSize = 3,
     #[error("a weight is NaN or infinite")]
     NonFinite = 4,
-    #[error("the batch names a world the evaluator never received")]
+    #[error("the batch names a world the evaluator does not have (not received yet, or forgotten unused)")]
     UnknownWorld = 5,
     #[error("unknown reward kind")]
     BadKind = 6,

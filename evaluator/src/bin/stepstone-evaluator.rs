@@ -36,6 +36,17 @@ struct Args {
     /// threads, which feed them).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=19))]
     nice: u8,
+    /// Forget a world no batch has used for this many seconds (its learner sends it again
+    /// when it needs it).
+    #[arg(long, default_value_t = stepstone_evaluator::server::FORGET_WORLDS_AFTER.as_secs_f64(), value_parser = positive_seconds)]
+    forget_worlds_after: f64,
+}
+
+fn positive_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(s) if s.is_finite() && s > 0.0 && s < 1e9 => Ok(s),
+        _ => Err(format!("`{text}`: give a number of seconds above 0")),
+    }
 }
 
 fn main() {
@@ -51,6 +62,7 @@ fn main() {
         parent_pid: args.parent,
         kernel,
         nice: args.nice,
+        forget_after: std::time::Duration::from_secs_f64(args.forget_worlds_after),
         sizing: Sizing {
             max_evaluators: args.max_evaluators,
             max_batch_floats: args.max_batch_floats,

@@ -31,6 +31,7 @@ pub fn evaluator(args: &crate::cli::EvaluatorArgs) -> Result<(), Failure> {
         parent_pid: args.parent,
         kernel,
         nice: args.nice,
+        forget_after: stepstone_evaluator::server::FORGET_WORLDS_AFTER,
         sizing: stepstone_shared::wire::Sizing {
             max_evaluators: args.max_evaluators,
             max_batch_floats: args.max_batch_floats,
