@@ -137,6 +137,25 @@ impl Evaluator {
         }
     }
 
+    /// At least how many bytes an evaluator of `domain` running `kernel` allocates: its
+    /// largest buffers. They grow with states x rovers (the trajectories), and with the
+    /// square of the team on the lane kernels (the rover-pair table) or with states x POIs
+    /// on the scalar one (the reward engine's closest observers per POI and state). A lower
+    /// bound, so that a domain it refuses could not have run.
+    pub fn working_bytes(domain: &Domain, kernel: Kernel) -> u64 {
+        let (n, states, pois) = (domain.n_rovers() as u64, domain.n_states() as u64, domain.n_pois as u64);
+        // The recorded trajectory's x and y (f32).
+        let trajectory = 8 * n * states;
+        if kernel == Kernel::Scalar {
+            // The closest observers' distances and rovers (f32, u32) per POI and state.
+            let slots: u64 = domain.reward.requirements.iter().map(|&need| u64::from(need) + 1).sum();
+            return trajectory + 8 * pois * states * slots;
+        }
+        // Lane rows: the rover pairs, the lanes' trajectories (x and y), the packed weights.
+        let row = std::mem::size_of::<crate::lanemath::Lanes>().next_multiple_of(64) as u64;
+        trajectory + row * (n * n + 2 * states * n + n * domain.n_weights() as u64)
+    }
+
     /// An evaluator of the world drawn for the trial seeded `seed`.
     pub fn for_seed(domain: &Domain, seed: u64) -> Evaluator {
         Evaluator::new(domain, World::generate(domain, seed))

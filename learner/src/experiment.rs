@@ -175,6 +175,12 @@ fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].matches('\n').count() + 1
 }
 
+/// Trials one run holds at most: each keeps its curve in memory until the run writes them.
+pub const MAX_RUN_TRIALS: u64 = 1_000_000;
+
+/// Curve points one run holds at most: 40 bytes each in memory, about 30 in `curves.csv`.
+pub const MAX_RUN_POINTS: u64 = 50_000_000;
+
 impl ExperimentFile {
     fn validate(&self) -> Result<Experiment, ConfigError> {
         if self.name.trim().is_empty() || self.name.contains(['/', '\\']) {
@@ -251,6 +257,28 @@ impl ExperimentFile {
             Some(n) => n,
             None => length.div_ceil(300).max(1),
         };
+        // A run holds every trial's curve until it writes them.
+        let trials = u64::from(self.trials) * rewards.len() as u64 * variants.len() as u64;
+        if trials > MAX_RUN_TRIALS {
+            return Err(ConfigError::new(
+                "trials",
+                format!(
+                    "{} trials x {} rewards x {} settings is {trials} trials in one run; at most {MAX_RUN_TRIALS} (a sweep runs more: as many seeds as it lists, each a run)",
+                    self.trials,
+                    rewards.len(),
+                    variants.len()
+                ),
+            ));
+        }
+        let points = trials * (u64::from(length.div_ceil(record_every)) + 1);
+        if points > MAX_RUN_POINTS {
+            return Err(ConfigError::new(
+                "record_every",
+                format!(
+                    "{trials} trials of {length} steps, recorded every {record_every}, make {points} curve points; at most {MAX_RUN_POINTS} (record less often, or fewer trials)"
+                ),
+            ));
+        }
         Ok(Experiment {
             name: self.name.clone(),
             description: self.description.clone(),
@@ -342,6 +370,13 @@ mod tests {
             ("name = \"x\"\nrewards = [\"G\"]\n[stateless]\ncoupling = 0".to_string(), "stateless.coupling"),
             ("name = \"x\"\nrewards = [\"G\"]".to_string(), "rover"),
             ("name = \"x\"\nrewards = [\"G\"]\ntrials = 0\n[stateless]".to_string(), "trials"),
+            // Too much to hold: 3 x 400,000 trials; 1,000 trials of 10^6 episodes, every one recorded.
+            ("name = \"x\"\nrewards = [\"G\", \"D\", \"Dpp\"]\ntrials = 400000\n[stateless]".to_string(), "trials"),
+            (
+                "name = \"x\"\nrewards = [\"G\"]\ntrials = 1000\nrecord_every = 1\n[stateless]\nepisodes = 1000000"
+                    .to_string(),
+                "record_every",
+            ),
         ];
         for (text, field) in cases {
             let err = Experiment::parse(&text, &Overrides::default()).unwrap_err();

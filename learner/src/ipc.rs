@@ -633,8 +633,25 @@ fn check_liveness(shared: &Shared) {
     }
 }
 
+/// Whether a team of `domain` fits the samples of services sized `sizing`: a batch part holds
+/// at least one team's weights and failure flags, a result part its outcomes.
+pub fn check_team_fits(domain: &Domain, sizing: &Sizing) -> Result<(), String> {
+    let n = domain.n_rovers();
+    let floats = n * domain.n_weights() + n;
+    if floats > sizing.max_batch_floats || n > sizing.max_result_outcomes {
+        return Err(format!(
+            "one team of {n} rovers with {} weights each is {floats} floats and {n} outcomes; an evaluator process's samples hold {} floats and {} outcomes (evaluate it in-process)",
+            domain.n_weights(),
+            sizing.max_batch_floats,
+            sizing.max_result_outcomes
+        ));
+    }
+    Ok(())
+}
+
 impl Backend for ProcessPool {
     fn open(&self, domain: &Domain, world_seed: u64) -> anyhow::Result<Box<dyn Session>> {
+        check_team_fits(domain, &self.shared.options.sizing).map_err(|e| anyhow!(e))?;
         let world_id = self.shared.next_world.fetch_add(1, Ordering::Relaxed);
         let shared = &self.shared;
         let done_service = Links::session_done(&shared.node, &shared.names, &shared.options.sizing, world_id, true)

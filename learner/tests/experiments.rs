@@ -150,6 +150,10 @@ fn bad_experiments_fail_with_exit_2_before_any_work() {
             "rover.domain.observation_radius",
         ),
         ("name = \"b\"\nrewards = [\"G\"]\n[rover.domain\ncoupling = 3", "experiment"),
+        // Too much to hold, to send or to allocate: checked before the folder is made.
+        ("name = \"b\"\nrewards = [\"G\"]\ntrials = 2000000\n[rover.domain]\ncoupling = 3", "trials"),
+        ("name = \"b\"\nrewards = [\"G\"]\n[rover.domain]\ncoupling = 3\nhidden = 4096", "in-process"),
+        ("name = \"b\"\nrewards = [\"G\"]\n[rover.domain]\ncoupling = 3\nrovers = [40000]", "rover.domain"),
     ];
     for (text, field) in cases {
         std::fs::write(&bad, text).unwrap();

@@ -115,6 +115,15 @@ impl EvaluationPlan {
         })
     }
 
+    /// Checks, before any work, that every domain of a run can be evaluated the way this
+    /// plan evaluates (in-process if `in_process`, or if the plan says so): see
+    /// [`check_domain`].
+    pub fn check(&self, domains: &[&stepstone_shared::Domain], in_process: bool) -> Result<(), Failure> {
+        let in_process = self.in_process || in_process;
+        let evaluators = if in_process { self.workers } else { self.processes };
+        domains.iter().try_for_each(|domain| check_domain(domain, self.kernel, evaluators, !in_process))
+    }
+
     /// Starts the backend: in-process (`parallel_teams` splits batches over threads), or a
     /// pool of pinned evaluator processes on `service`.
     pub fn start(&self, in_process: bool, parallel_teams: bool, service: Option<String>) -> Result<Started, Failure> {
@@ -148,6 +157,45 @@ impl EvaluationPlan {
     }
 }
 
+/// Checks that `domain` can be evaluated by `evaluators` evaluators running `kernel`, in
+/// evaluator processes if `processes`: a team fits an evaluator process's samples, and the
+/// evaluators' buffers fit the memory this machine has available (a domain too big for either
+/// would otherwise fail in the middle of the run, or abort it).
+pub fn check_domain(
+    domain: &stepstone_shared::Domain,
+    kernel: Kernel,
+    evaluators: usize,
+    processes: bool,
+) -> Result<(), Failure> {
+    if processes {
+        crate::ipc::check_team_fits(domain, &stepstone_shared::wire::DEFAULT_SIZING)
+            .map_err(|e| Failure::input(format!("rover.domain: {e}")))?;
+    }
+    let need = stepstone_evaluator::evaluate::Evaluator::working_bytes(domain, kernel) * evaluators as u64;
+    if let Some(free) = available_memory()
+        && need > free
+    {
+        return Err(Failure::input(format!(
+            "rover.domain: {} rovers, {} POIs and {} steps need at least {} MiB for {evaluators} evaluators (it grows with rovers squared, rovers x steps and POIs x steps); this machine has {} MiB available",
+            domain.n_rovers(),
+            domain.n_pois,
+            domain.steps,
+            need >> 20,
+            free >> 20
+        )));
+    }
+    Ok(())
+}
+
+/// The memory this machine has available (`MemAvailable` in `/proc/meminfo`; `None`: not
+/// known).
+fn available_memory() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = meminfo.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
 /// A started evaluation backend.
 pub struct Started {
     pub backend: Box<dyn crate::eval::Backend>,
@@ -162,6 +210,28 @@ pub struct Started {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A domain too big for the samples or the memory is refused before any work, naming
+    /// what to change; the standard one passes.
+    #[test]
+    fn domains_too_big_to_evaluate_are_refused_up_front() {
+        let domain = |text: &str| stepstone_shared::Domain::from_toml(text).unwrap();
+        let standard = domain("coupling = 3");
+        let portable = Kernel::Portable;
+        assert!(check_domain(&standard, portable, 2, true).is_ok());
+        // 12 policies of 45,058 weights: more than one batch sample holds, fine in-process.
+        let wide = domain("coupling = 3\nhidden = 4096");
+        let err = check_domain(&wide, portable, 2, true).unwrap_err().to_string();
+        assert!(err.contains("540708 floats") && err.contains("in-process"), "{err}");
+        assert!(check_domain(&wide, portable, 2, false).is_ok());
+        // The lane kernels' rover-pair table alone: 65,536^2 rows of 64 bytes, 256 GiB.
+        let huge = domain("coupling = 3\nrovers = [65536]");
+        assert!(stepstone_evaluator::evaluate::Evaluator::working_bytes(&huge, portable) > 1 << 38);
+        if available_memory().is_some_and(|free| free < 1 << 38) {
+            let err = check_domain(&huge, portable, 1, false).unwrap_err().to_string();
+            assert!(err.contains("65536 rovers") && err.contains("MiB available"), "{err}");
+        }
+    }
 
     /// Without `--workers` a pool takes one process per CPU up to what the services are sized
     /// for, so the default run starts on a machine of any size; `--workers` is taken as

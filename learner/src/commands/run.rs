@@ -22,6 +22,17 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     if let Some(name) = &args.service {
         stepstone_shared::wire::ServiceNames::new(name).map_err(|e| Failure::input(format!("--service: {e}")))?;
     }
+    // The stateless domain has no rollouts to hand out: it always runs in-process.
+    let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
+    let domains: Vec<&stepstone_shared::Domain> = experiment
+        .variants
+        .iter()
+        .filter_map(|v| match &v.setting {
+            Setting::Rover { domain, .. } => Some(domain),
+            Setting::Stateless(_) => None,
+        })
+        .collect();
+    plan.check(&domains, stateless)?;
     let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
     results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
         .map_err(|e| Failure::input(format!("{}: {e}", dir.join("config.toml").display())))?;
@@ -30,8 +41,6 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     install_interrupt_handler(Arc::clone(&stop));
     let units = runner::units(&experiment).len();
     let log = Log::new(units, &experiment.name);
-    // The stateless domain has no rollouts to hand out: it always runs in-process.
-    let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
     let super::Started { backend, workers, threads: trial_threads, line } =
         plan.start(stateless, units < plan.workers, args.service.clone())?;
     if let Some(line) = line {

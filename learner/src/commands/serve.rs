@@ -31,6 +31,7 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
         return Err(Failure::input("--workers: must be at least 1"));
     }
     let workers = super::processes_arg(args.workers);
+    super::check_domain(&domain, stepstone_evaluator::kernel::Kernel::best(), workers, true)?;
     let mut options = PoolOptions::new(workers);
     options.pin = !args.no_pin;
     let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
