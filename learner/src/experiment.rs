@@ -128,6 +128,14 @@ pub struct Overrides {
 }
 
 impl Experiment {
+    /// The rover domains of its settings (none in the stateless domain).
+    pub fn rover_domains(&self) -> impl Iterator<Item = &Domain> {
+        self.variants.iter().filter_map(|v| match &v.setting {
+            Setting::Rover { domain, .. } => Some(domain),
+            Setting::Stateless(_) => None,
+        })
+    }
+
     /// A preset by name, or a TOML file by path.
     pub fn load(spec: &str, overrides: &Overrides) -> Result<Experiment, ConfigError> {
         let text = match PRESETS.iter().find(|(name, _)| *name == spec) {

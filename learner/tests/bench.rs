@@ -80,7 +80,14 @@ fn bench_rejects_a_bad_duration() {
         assert!(!out.status.success());
         assert!(String::from_utf8_lossy(&out.stderr).contains("--seconds"), "{}", String::from_utf8_lossy(&out.stderr));
     }
-    let out = stepstone(&["bench", "--end-to-end", "--sizes", "30,0"]);
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--sizes"), "{}", String::from_utf8_lossy(&out.stderr));
+    // Bad, or more than the memory holds (4e9 teams: 19 TB of weights): exit 2, naming the option.
+    for (args, option) in [
+        (&["--end-to-end", "--sizes", "30,0"][..], "--sizes"),
+        (&["--end-to-end", "--sizes", "30,4000000000"][..], "--sizes"),
+        (&["--teams", "4000000000"][..], "--teams"),
+    ] {
+        let out = stepstone(&[&["bench"][..], args].concat());
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        assert!(String::from_utf8_lossy(&out.stderr).contains(option), "{}", String::from_utf8_lossy(&out.stderr));
+    }
 }

@@ -158,6 +158,8 @@ fn bad_sweeps_fail_with_exit_2() {
         ("name = \"x\"\nexperiments = [\"fig9.9\"]\n", "fig9.9"),
         ("name = \"x\"\nexperiments = [\"fig4.3\"]\nseedz = [1]\n", "seedz"),
         ("name = \"x\"\nexperiments = [\"fig4.3\"]\n[grid]\ncoupling = [2]\n", "already sweeps"),
+        // A team too big for an evaluator process's samples: refused before the folder is made.
+        ("name = \"x\"\nexperiments = [\"fig5.3\"]\n[grid]\nrovers = [30000]\n", "in-process"),
     ] {
         std::fs::write(&path, text).unwrap();
         let out = stepstone(&["sweep", path.to_str().unwrap(), "--out", dir.join("o").to_str().unwrap()]);
@@ -167,6 +169,7 @@ fn bad_sweeps_fail_with_exit_2() {
             "{text}: {}",
             String::from_utf8_lossy(&out.stderr)
         );
+        assert!(!dir.join("o").exists(), "{text}: the sweep's folder was made");
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

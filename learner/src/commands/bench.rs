@@ -22,12 +22,20 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
         kernel: super::kernel_arg(args.kernel.as_deref())?.name().to_string(),
         ..Setting::standard()
     };
-    setting.domain().map_err(|e| Failure::input(e.to_string()))?;
+    let domain = setting.domain().map_err(|e| Failure::input(e.to_string()))?;
     if args.teams == 0 {
         return Err(Failure::input("--teams: must be at least 1"));
     }
     if args.sizes.is_empty() || args.sizes.contains(&0) {
         return Err(Failure::input("--sizes: every batch size must be at least 1"));
+    }
+    let kernel = super::kernel_arg(args.kernel.as_deref())?;
+    super::check_domain(&domain, kernel, 1, false)?;
+    super::check_batch(&domain, args.teams as usize, "--teams")?;
+    if args.end_to_end || args.client.is_some() {
+        let standard = Setting::standard().domain().map_err(|e| Failure::input(e.to_string()))?;
+        let largest = args.sizes.iter().copied().max().unwrap_or(1) as usize;
+        super::check_batch(&standard, largest, "--sizes")?;
     }
     if let Some(service) = &args.client {
         let mut lines = vec![format!("Rust client against `{service}`, D++, standard setting")];
@@ -39,7 +47,6 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
         return print_line(&lines.join("\n"));
     }
     if args.end_to_end {
-        let kernel = super::kernel_arg(args.kernel.as_deref())?;
         let rows =
             bench::end_to_end(&args.sizes, Duration::from_secs_f64(args.seconds), kernel).map_err(Failure::Runtime)?;
         if args.json {

@@ -58,6 +58,7 @@ pub fn domain_arg(path: Option<&std::path::Path>) -> Result<stepstone_shared::Do
 /// `stepstone evaluate`: in-process rewards of a weight file, as JSON.
 pub fn evaluate(args: &crate::cli::EvaluateArgs) -> Result<(), Failure> {
     let domain = domain_arg(args.domain.as_deref())?;
+    check_domain(&domain, Kernel::best(), 1, false)?;
     let kind = stepstone_shared::RewardKind::from_name(&args.kind)
         .ok_or_else(|| Failure::input(format!("--kind: unknown reward `{}` (G, D, Dpp)", args.kind)))?;
     let bytes = std::fs::read(&args.weights).map_err(|e| Failure::input(format!("{}: {e}", args.weights.display())))?;
@@ -171,15 +172,36 @@ pub fn check_domain(
         crate::ipc::check_team_fits(domain, &stepstone_shared::wire::DEFAULT_SIZING)
             .map_err(|e| Failure::input(format!("rover.domain: {e}")))?;
     }
-    let need = stepstone_evaluator::evaluate::Evaluator::working_bytes(domain, kernel) * evaluators as u64;
+    let per = stepstone_evaluator::evaluate::Evaluator::working_bytes(domain, kernel);
+    let need = per.saturating_mul(evaluators as u64);
     if let Some(free) = available_memory()
         && need > free
     {
         return Err(Failure::input(format!(
-            "rover.domain: {} rovers, {} POIs and {} steps need at least {} MiB for {evaluators} evaluators (it grows with rovers squared, rovers x steps and POIs x steps); this machine has {} MiB available",
+            "rover.domain: {} rovers, {} POIs and {} steps need at least {} MiB per evaluator, {} MiB for {evaluators} (it grows with rovers squared, rovers x steps and POIs x steps); this machine has {} MiB available",
             domain.n_rovers(),
             domain.n_pois,
             domain.steps,
+            per >> 20,
+            need >> 20,
+            free >> 20
+        )));
+    }
+    Ok(())
+}
+
+/// Checks that a batch of `teams` teams of `domain` (its weights and outcomes, a few copies
+/// of them at most in the benches) fits the memory available; `what` names the option.
+pub fn check_batch(domain: &stepstone_shared::Domain, teams: usize, what: &str) -> Result<(), Failure> {
+    let n = domain.n_rovers() as u64;
+    let team_bytes =
+        4 * n * domain.n_weights() as u64 + n * std::mem::size_of::<stepstone_shared::AgentOutcome>() as u64;
+    let need = team_bytes.saturating_mul(teams as u64);
+    if let Some(free) = available_memory()
+        && need > free
+    {
+        return Err(Failure::input(format!(
+            "{what}: {teams} teams of {n} rovers are {} MiB of weights and outcomes; this machine has {} MiB available",
             need >> 20,
             free >> 20
         )));

@@ -24,14 +24,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     }
     // The stateless domain has no rollouts to hand out: it always runs in-process.
     let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
-    let domains: Vec<&stepstone_shared::Domain> = experiment
-        .variants
-        .iter()
-        .filter_map(|v| match &v.setting {
-            Setting::Rover { domain, .. } => Some(domain),
-            Setting::Stateless(_) => None,
-        })
-        .collect();
+    let domains: Vec<_> = experiment.rover_domains().collect();
     plan.check(&domains, stateless)?;
     let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
     results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())

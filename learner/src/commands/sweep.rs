@@ -32,7 +32,18 @@ pub fn run(args: &SweepArgs) -> Result<(), Failure> {
 }
 
 fn load(file: &Path, out: Option<&Path>) -> Result<(Sweep, PathBuf), Failure> {
+    load_checked(file, out, &|_| Ok(()))
+}
+
+/// [`load`], with `check` run on the sweep before its folder is made.
+fn load_checked(
+    file: &Path,
+    out: Option<&Path>,
+    check: &dyn Fn(&[&stepstone_shared::Domain]) -> Result<(), Failure>,
+) -> Result<(Sweep, PathBuf), Failure> {
     let sweep = Sweep::load(file).map_err(|e| Failure::input(format!("{}: {e}", file.display())))?;
+    let domains: Vec<_> = sweep.cells.iter().flat_map(|cell| cell.experiment.rover_domains()).collect();
+    check(&domains)?;
     let out = out.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("results/sweeps").join(&sweep.file.name));
     std::fs::create_dir_all(out.join("trials")).map_err(|e| Failure::input(format!("{}: {e}", out.display())))?;
     Ok((sweep, out))
@@ -50,7 +61,7 @@ fn sweep_kernel(name: Option<&str>) -> Result<Kernel, Failure> {
 fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     let mut plan = super::EvaluationPlan::from_args(&args.evaluation)?;
     plan.kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
-    let (sweep, out) = load(file, args.out.as_deref())?;
+    let (sweep, out) = load_checked(file, args.out.as_deref(), &|domains| plan.check(domains, false))?;
     let missing = sweep.missing(&out);
     let log = Log::new(missing.len(), &sweep.file.name);
     log.line(&format!(
@@ -107,7 +118,8 @@ fn run_trials(
     kernel: Option<&str>,
 ) -> Result<(), Failure> {
     let kernel = sweep_kernel(kernel)?;
-    let (sweep, out) = load(file, out)?;
+    let (sweep, out) =
+        load_checked(file, out, &|domains| domains.iter().try_for_each(|d| super::check_domain(d, kernel, 1, false)))?;
     let stop = AtomicBool::new(false);
     let backend = InProcess { parallel_teams: false, kernel };
     for i in index..(index + count).min(sweep.trials.len()) {
