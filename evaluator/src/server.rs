@@ -264,9 +264,7 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
             let outcome = match verdict {
                 Err(error) => Err(error),
                 Ok(kind) => {
-                    let kept = evaluators.get_mut(&h.world_id).expect("checked");
-                    kept.used = Instant::now();
-                    let evaluator = &mut kept.evaluator;
+                    let evaluator = &mut evaluators.get_mut(&h.world_id).expect("checked").evaluator;
                     let payload = sample.payload();
                     let weights_len = payload.len() - h.agents_per_team as usize;
                     failed.clear();
@@ -289,6 +287,7 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
                     send_filled(header, agents, &mut evaluate)?
                 }
             };
+            // Used from the end of its batch: nothing forgets a world during one.
             if let Some(kept) = evaluators.get_mut(&h.world_id) {
                 kept.used = Instant::now();
             }

@@ -204,14 +204,23 @@ pub fn fresh_service_name() -> String {
 }
 
 /// Removes shared-memory and iceoryx2 files left by stepstone runs whose learner is dead
-/// (their names start `stepstone_run-<pid>-`). Returns how many were removed.
+/// (their names start `stepstone_run-<pid>-`, the fresh names) and on whose prefix no live
+/// node is left (a name given by hand may look fresh). Returns how many were removed.
 pub fn clean_stale_files() -> usize {
     let dead = |name: &str| -> bool {
         let Some(rest) = name.strip_prefix("stepstone_run-") else { return false };
         let pid: Option<u32> = rest.split('-').next().and_then(|p| p.parse().ok());
         pid.is_some_and(|pid| !process_alive(pid))
     };
-    remove_run_files(find_run_files(&dead))
+    // A file is `stepstone_<service>_...`, and a service name has no `_`.
+    let services: std::collections::BTreeSet<String> = find_run_files(&dead)
+        .iter()
+        .filter_map(|path| {
+            let name = path.file_name()?.to_string_lossy().into_owned();
+            Some(name.strip_prefix("stepstone_")?.split('_').next()?.to_string())
+        })
+        .collect();
+    services.iter().filter_map(|service| ServiceNames::new(service).ok()?.remove_files_if_unused().ok()).sum()
 }
 
 /// Files of one run's prefix that still exist ([`ServiceNames::files`]).

@@ -239,6 +239,27 @@ fn the_files_of_a_run_killed_whole_are_cleaned_at_the_next_start() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+#[test]
+fn a_live_service_whose_name_looks_like_a_dead_runs_keeps_its_files() {
+    let _starts = starts();
+    // Named like a fresh run of a process that cannot exist (above any pid_max).
+    let service = format!("run-999999999-{}", std::process::id());
+    let _clean = CleanFiles(service.clone());
+    let names = ServiceNames::new(&service).unwrap();
+    let node = NodeBuilder::new().config(&names.config().unwrap()).create::<Ipc>().unwrap();
+    let _links = Links::open(&node, &names, &DEFAULT_SIZING).unwrap();
+    let files = files_of(&service);
+    assert!(!files.is_empty());
+    stepstone::ipc::clean_stale_files();
+    assert_eq!(files_of(&service), files, "a live service's files were removed");
+    // Once its node is gone, they are stale.
+    drop(_links);
+    drop(node);
+    assert!(!files_of(&service).is_empty(), "iceoryx2 keeps the node-id counter");
+    stepstone::ipc::clean_stale_files();
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+}
+
 /// Removes a service's files when dropped (declare it first: it is dropped last).
 struct CleanFiles(String);
 
