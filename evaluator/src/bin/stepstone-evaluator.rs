@@ -45,7 +45,7 @@ struct Args {
 fn positive_seconds(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
         Ok(s) if s.is_finite() && s > 0.0 && s < 1e9 => Ok(s),
-        _ => Err(format!("`{text}`: give a number of seconds above 0")),
+        _ => Err(format!("`{text}`: give a number of seconds above 0 and below 10^9")),
     }
 }
 

@@ -13,13 +13,14 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
     if !(args.seconds.is_finite() && args.seconds > 0.0) {
         return Err(Failure::input("--seconds: must be a number > 0"));
     }
+    let kernel = super::kernel_arg(args.kernel.as_deref())?;
     let setting = Setting {
         rovers: args.rovers,
         // The standard setting has 10 POIs for 12 rovers; other sizes scale alike.
         pois: args.pois.unwrap_or(((args.rovers as f64) * 10.0 / 12.0).round().max(1.0) as u32),
         coupling: args.coupling,
         teams: args.teams,
-        kernel: super::kernel_arg(args.kernel.as_deref())?.name().to_string(),
+        kernel: kernel.name().to_string(),
         ..Setting::standard()
     };
     let domain = setting.domain().map_err(|e| Failure::input(e.to_string()))?;
@@ -29,7 +30,6 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
     if args.sizes.is_empty() || args.sizes.contains(&0) {
         return Err(Failure::input("--sizes: every batch size must be at least 1"));
     }
-    let kernel = super::kernel_arg(args.kernel.as_deref())?;
     super::check_domain(&domain, kernel, 1, false)?;
     super::check_batch(&domain, args.teams as usize, "--teams")?;
     if args.end_to_end || args.client.is_some() {
