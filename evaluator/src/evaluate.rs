@@ -102,12 +102,13 @@ impl BatchError {
     }
 }
 
-/// Evaluates teams in one world. Cheap to clone: one per thread or process.
-#[derive(Clone, Debug)]
-pub struct Evaluator {
-    domain: Domain,
-    world: World,
-    kernel: Kernel,
+/// The buffers an [`Evaluator`] works in: rollout states, lane rows, reward slots, the last
+/// trajectory. Nothing in them outlives a call but what is recomputed from its key (the
+/// weight places of a team shape, the radius's threshold), so one scratch serves evaluators
+/// of any worlds and domains in turn ([`Evaluator::evaluate_in`]) with the same bits: an
+/// evaluator process keeps one for all the worlds it holds, not one per world.
+#[derive(Clone, Debug, Default)]
+pub struct Scratch {
     rollout: Rollout,
     lanes: LaneRollout,
     rewards: RewardEngine,
@@ -119,6 +120,23 @@ pub struct Evaluator {
     trajectory_lane: Option<usize>,
 }
 
+impl Scratch {
+    /// An empty scratch: its buffers grow at their first use.
+    pub fn new() -> Scratch {
+        Scratch::default()
+    }
+}
+
+/// Evaluates teams in one world. Cheap to clone: one per thread or process.
+#[derive(Clone, Debug)]
+pub struct Evaluator {
+    domain: Domain,
+    world: World,
+    kernel: Kernel,
+    /// Its own buffers; [`Evaluator::evaluate_in`] works in a caller's instead.
+    s: Scratch,
+}
+
 impl Evaluator {
     /// An evaluator of `domain` in `world` (which must have been drawn for `domain`).
     pub fn new(domain: &Domain, world: World) -> Evaluator {
@@ -126,14 +144,9 @@ impl Evaluator {
         assert_eq!(world.n_pois(), domain.n_pois, "world drawn for another domain");
         Evaluator {
             domain: domain.clone(),
-            trajectory: Trajectory::new(domain.n_rovers(), domain.n_states()),
-            trajectory_lane: None,
             world,
             kernel: Kernel::best(),
-            rollout: Rollout::new(),
-            lanes: LaneRollout::new(),
-            rewards: RewardEngine::new(),
-            lane_rewards: LaneScorer::new(),
+            s: Scratch { trajectory: Trajectory::new(domain.n_rovers(), domain.n_states()), ..Scratch::default() },
         }
     }
 
@@ -231,6 +244,21 @@ impl Evaluator {
         debug_assert!(finite.is_ok(), "a checked batch's weights are finite");
     }
 
+    /// [`Evaluator::evaluate`] in `scratch` in place of this evaluator's own buffers: the same
+    /// results, bit for bit. Its own buffers (and so [`Evaluator::trajectory`]) are left as
+    /// they were; the trajectory of this batch's last team stays in `scratch`.
+    pub fn evaluate_in(
+        &mut self,
+        scratch: &mut Scratch,
+        batch: &Batch<'_>,
+        out: &mut [AgentOutcome],
+    ) -> Result<(), BatchError> {
+        std::mem::swap(&mut self.s, scratch);
+        let result = self.evaluate(batch, out);
+        std::mem::swap(&mut self.s, scratch);
+        result
+    }
+
     /// Like [`Evaluator::evaluate`], and records every team's trajectory into `trajectories`
     /// (one per team, reusing its buffers). The same rewards, bit for bit.
     pub fn evaluate_recording(
@@ -262,7 +290,7 @@ impl Evaluator {
             {
                 self.evaluate_team(weights, batch.failed, batch.kind, agents);
                 if let Some(trajectories) = record.as_deref_mut() {
-                    trajectories[t].clone_from(&self.trajectory);
+                    trajectories[t].clone_from(&self.s.trajectory);
                 }
             }
             return Ok(());
@@ -279,7 +307,7 @@ impl Evaluator {
         for (g, (weights, agents)) in batch.weights.chunks(LANES * team_len).zip(out.chunks_mut(LANES * n)).enumerate()
         {
             teams = weights.len() / team_len;
-            if !self.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed) {
+            if !self.s.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed) {
                 // The groups before were finite: the first bad weight is in this one (where
                 // the scan finds it, as the kernel's check and the scan agree).
                 let from = g * LANES * team_len;
@@ -288,30 +316,30 @@ impl Evaluator {
                 // (its last team was the last one evaluated), or, for the first group, what
                 // `trajectory_lane` already names.
                 if g > 0 {
-                    self.trajectory_lane = Some(LANES - 1);
+                    self.s.trajectory_lane = Some(LANES - 1);
                 }
                 return Err(BatchError::non_finite(k, &self.domain));
             }
             if in_lanes {
-                let (xs, ys) = self.lanes.positions();
-                self.lane_rewards.score(wide, pois, xs, ys, n, params, batch.kind, teams, agents);
+                let (xs, ys) = self.s.lanes.positions();
+                self.s.lane_rewards.score(wide, pois, xs, ys, n, params, batch.kind, teams, agents);
             } else {
-                self.lanes.observe(wide, &self.world, params, teams);
+                self.s.lanes.observe(wide, &self.world, params, teams);
                 for (lane, team_out) in agents.chunks_exact_mut(n).enumerate() {
-                    let observed = self.lanes.observed(lane);
+                    let observed = self.s.lanes.observed(lane);
                     let types = &self.world.rover_types;
-                    self.rewards.score_observed(pois, n_counted, observed, types, params, batch.kind, team_out);
+                    self.s.rewards.score_observed(pois, n_counted, observed, types, params, batch.kind, team_out);
                 }
             }
             if let Some(trajectories) = record.as_deref_mut() {
                 for lane in 0..teams {
-                    self.lanes.trajectory(lane, &mut trajectories[g * LANES + lane]);
+                    self.s.lanes.trajectory(lane, &mut trajectories[g * LANES + lane]);
                 }
             }
         }
         if teams > 0 {
             // What [`Evaluator::trajectory`] promises: the last team's, copied when asked for.
-            self.trajectory_lane = Some(teams - 1);
+            self.s.trajectory_lane = Some(teams - 1);
         }
         Ok(())
     }
@@ -325,10 +353,10 @@ impl Evaluator {
         kind: RewardKind,
         out: &mut [AgentOutcome],
     ) -> f32 {
-        self.rollout.run(&self.domain, &self.world, weights, failed, &mut self.trajectory);
-        self.trajectory_lane = None;
+        self.s.rollout.run(&self.domain, &self.world, weights, failed, &mut self.s.trajectory);
+        self.s.trajectory_lane = None;
         let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
-        self.rewards.score(pois, &self.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
+        self.s.rewards.score(pois, &self.s.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
     }
 
     /// The trajectory of the last team rolled out. After a batch rejected for a NaN or
@@ -336,10 +364,10 @@ impl Evaluator {
     /// kernels roll out group by group), or, with the scalar kernel (which checks every weight
     /// first), the last team of the batch before.
     pub fn trajectory(&mut self) -> &Trajectory {
-        if let Some(lane) = self.trajectory_lane.take() {
-            self.lanes.trajectory(lane, &mut self.trajectory);
+        if let Some(lane) = self.s.trajectory_lane.take() {
+            self.s.lanes.trajectory(lane, &mut self.s.trajectory);
         }
-        &self.trajectory
+        &self.s.trajectory
     }
 }
 

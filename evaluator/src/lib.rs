@@ -23,7 +23,7 @@ pub mod server;
 pub mod trajectory;
 pub mod world;
 
-pub use evaluate::{Batch, BatchError, Checked, Evaluator, first_non_finite};
+pub use evaluate::{Batch, BatchError, Checked, Evaluator, Scratch, first_non_finite};
 pub use kernel::Kernel;
 pub use reward::{PoiView, RewardEngine};
 pub use trajectory::Trajectory;

@@ -15,7 +15,7 @@ use stepstone_shared::wire::{
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
-use crate::evaluate::{Batch, BatchError, Evaluator};
+use crate::evaluate::{Batch, BatchError, Evaluator, Scratch};
 use crate::kernel::Kernel;
 
 /// How the process runs.
@@ -212,6 +212,10 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
     send(hello)?;
     announce(None);
     let mut evaluators: HashMap<u64, Kept> = HashMap::new();
+    // One set of buffers for every world's evaluator: a run keeps several worlds in flight
+    // (one per trial), and their batches take turns, so one scratch in the core's cache, not
+    // one per world.
+    let mut scratch = Scratch::new();
     let mut learner = options.parent_pid;
     let mut last_check = Instant::now();
     let mut last_hello = Instant::now();
@@ -279,7 +283,7 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
                     worked = true;
                     let agents = h.team_count as usize * h.agents_per_team as usize;
                     let mut evaluate = |out: &mut [AgentOutcome]| {
-                        evaluator.evaluate(&batch, out).map_err(|e| match e {
+                        evaluator.evaluate_in(&mut scratch, &batch, out).map_err(|e| match e {
                             BatchError::NonFinite { .. } => WireError::NonFinite,
                             _ => WireError::BadSize,
                         })

@@ -307,3 +307,50 @@ fn a_lane_rollout_reused_across_worlds_and_settings_gives_a_fresh_ones_trajector
         }
     }
 }
+
+#[test]
+fn one_scratch_serves_evaluators_of_every_setting_in_turn_with_fresh_ones_bits() {
+    // An evaluator process keeps one `Scratch` for all the worlds it holds: evaluations of
+    // worlds of different settings take turns in it, and each must give what an evaluator of
+    // its own gives, whatever ran in the scratch before.
+    let domains: Vec<Domain> = SETTINGS.iter().map(|text| Domain::from_toml(text).unwrap()).collect();
+    let kinds = [RewardKind::Dpp, RewardKind::G, RewardKind::D];
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let name = kernel.name();
+        let mut scratch = stepstone_evaluator::Scratch::new();
+        // Two worlds per setting, each with an evaluator whose own buffers are never used.
+        let mut held: Vec<(usize, Evaluator)> = (0..domains.len())
+            .flat_map(|s| [3, 4].map(|seed| (s, Evaluator::for_seed(&domains[s], seed).with_kernel(kernel).unwrap())))
+            .collect();
+        let own_before: Vec<Trajectory> = held.iter_mut().map(|(_, e)| e.trajectory().clone()).collect();
+        let mut compared = 0;
+        for round in 0..3 {
+            // Back and forth over the settings: every pair of neighbours in both orders.
+            let order: Vec<usize> =
+                if round % 2 == 0 { (0..held.len()).collect() } else { (0..held.len()).rev().collect() };
+            for k in order {
+                let (s, e) = &mut held[k];
+                let d = &domains[*s];
+                let teams = [37, 5, 16][round];
+                let w = weights(teams * d.n_rovers() * d.n_weights(), 100 * round as u64 + k as u64, 1.0);
+                let mut failed = vec![false; d.n_rovers()];
+                if round == 1 && d.n_rovers() > 1 {
+                    failed[1] = true;
+                }
+                let batch = Batch { weights: &w, failed: &failed, kind: kinds[(k + round) % kinds.len()] };
+                let mut got = vec![AgentOutcome::default(); teams * d.n_rovers()];
+                e.evaluate_in(&mut scratch, &batch, &mut got).unwrap();
+                let mut fresh = Evaluator::for_seed(d, [3, 4][k % 2]).with_kernel(kernel).unwrap();
+                let mut want = vec![AgentOutcome::default(); got.len()];
+                fresh.evaluate(&batch, &mut want).unwrap();
+                assert_eq!(bits(&got), bits(&want), "kernel {name}, setting {s}, evaluator {k}, round {round}");
+                compared += 1;
+            }
+        }
+        assert_eq!(compared, 3 * held.len());
+        // The evaluators' own buffers were not used.
+        for ((_, e), before) in held.iter_mut().zip(&own_before) {
+            assert_eq!(e.trajectory(), before, "kernel {name}: an evaluator's own trajectory changed");
+        }
+    }
+}
