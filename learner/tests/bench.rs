@@ -85,6 +85,8 @@ fn bench_rejects_a_bad_duration() {
         (&["--end-to-end", "--sizes", "30,0"][..], "--sizes"),
         (&["--end-to-end", "--sizes", "30,4000000000"][..], "--sizes"),
         (&["--teams", "4000000000"][..], "--teams"),
+        // 65536 rovers: an evaluator's buffers alone would be 256 GiB.
+        (&["--rovers", "65536"][..], "--rovers, --pois: 65536 rovers"),
     ] {
         let out = stepstone(&[&["bench"][..], args].concat());
         assert_eq!(out.status.code(), Some(2), "{args:?}");

@@ -138,6 +138,53 @@ def test_a_dead_server_fails_waiting_clients_with_a_clear_error(server):
     client.close()
 
 
+def test_a_server_stopped_under_a_client_leaves_it_its_files(server, tmp_path):
+    service, domain, proc = server
+    # The client in a process of its own, to read what iceoryx2 tells it on stderr.
+    code = f"""
+import sys, time
+sys.path.insert(0, {str(ROOT / 'python')!r})
+import numpy as np
+from stepstone_client import Client, ServerGone
+c = Client({service!r}, timeout=10)
+c.evaluate(np.zeros((2, 9, 101), dtype=np.float32))
+print("up", flush=True)
+sys.stdin.readline()
+try:
+    c.evaluate(np.zeros((2, 9, 101), dtype=np.float32))
+except ServerGone as e:
+    print("gone", flush=True)
+c.close()
+print("closed", flush=True)
+"""
+    child = subprocess.Popen(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    assert child.stdout.readline().strip() == "up"
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=10)
+
+    def files():
+        roots = [pathlib.Path("/dev/shm"), pathlib.Path("/tmp/iceoryx2")]
+        return [p for root in roots if root.exists() for p in root.rglob(f"stepstone_{service}_*")]
+
+    # The client still maps the service's files: they stay.
+    assert files(), "the stopped server removed the files of a client still attached"
+    out, err = child.communicate("\n", timeout=30)
+    assert out.split() == ["gone", "closed"], (out, err)
+    # iceoryx2 says "The static storage was already removed. This could be caused by a
+    # corrupted system." when a service's files were removed under a port of it.
+    assert "removed" not in err and "corrupt" not in err, err
+    # The next server under the name cleans what the last client left, and removes it all
+    # when it stops with no client attached.
+    again = start_server(service, domain)
+    with Client(service) as client:
+        assert client.evaluate(np.zeros((1, 9, 101), dtype=np.float32))["G"].shape == (1, 9)
+    again.send_signal(signal.SIGTERM)
+    again.wait(timeout=10)
+    assert not files(), files()
+
+
 def test_no_server_is_a_clear_error():
     service = f"nobody-{os.getpid()}"
     with pytest.raises(ServerGone, match="no stepstone service"):

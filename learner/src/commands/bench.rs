@@ -30,7 +30,7 @@ pub fn run(args: &BenchArgs) -> Result<(), Failure> {
     if args.sizes.is_empty() || args.sizes.contains(&0) {
         return Err(Failure::input("--sizes: every batch size must be at least 1"));
     }
-    super::check_domain(&domain, kernel, 1, false)?;
+    super::check_domain(&domain, "--rovers, --pois", kernel, 1, false)?;
     super::check_batch(&domain, args.teams as usize, "--teams")?;
     if args.end_to_end || args.client.is_some() {
         let standard = Setting::standard().domain().map_err(|e| Failure::input(e.to_string()))?;

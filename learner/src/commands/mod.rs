@@ -58,7 +58,7 @@ pub fn domain_arg(path: Option<&std::path::Path>) -> Result<stepstone_shared::Do
 /// `stepstone evaluate`: in-process rewards of a weight file, as JSON.
 pub fn evaluate(args: &crate::cli::EvaluateArgs) -> Result<(), Failure> {
     let domain = domain_arg(args.domain.as_deref())?;
-    check_domain(&domain, Kernel::best(), 1, false)?;
+    check_domain(&domain, "--domain", Kernel::best(), 1, false)?;
     let kind = stepstone_shared::RewardKind::from_name(&args.kind)
         .ok_or_else(|| Failure::input(format!("--kind: unknown reward `{}` (G, D, Dpp)", args.kind)))?;
     let bytes = std::fs::read(&args.weights).map_err(|e| Failure::input(format!("{}: {e}", args.weights.display())))?;
@@ -122,7 +122,7 @@ impl EvaluationPlan {
     pub fn check(&self, domains: &[&stepstone_shared::Domain], in_process: bool) -> Result<(), Failure> {
         let in_process = self.in_process || in_process;
         let evaluators = if in_process { self.workers } else { self.processes };
-        domains.iter().try_for_each(|domain| check_domain(domain, self.kernel, evaluators, !in_process))
+        domains.iter().try_for_each(|domain| check_domain(domain, "rover.domain", self.kernel, evaluators, !in_process))
     }
 
     /// Starts the backend: in-process (`parallel_teams` splits batches over threads), or a
@@ -161,16 +161,18 @@ impl EvaluationPlan {
 /// Checks that `domain` can be evaluated by `evaluators` evaluators running `kernel`, in
 /// evaluator processes if `processes`: a team fits an evaluator process's samples, and the
 /// evaluators' buffers fit the memory this machine has available (a domain too big for either
-/// would otherwise fail in the middle of the run, or abort it).
+/// would otherwise fail in the middle of the run, or abort it). `what` names where the domain
+/// was given (a config table, options) in the error.
 pub fn check_domain(
     domain: &stepstone_shared::Domain,
+    what: &str,
     kernel: Kernel,
     evaluators: usize,
     processes: bool,
 ) -> Result<(), Failure> {
     if processes {
         crate::ipc::check_team_fits(domain, &stepstone_shared::wire::DEFAULT_SIZING)
-            .map_err(|e| Failure::input(format!("rover.domain: {e}")))?;
+            .map_err(|e| Failure::input(format!("{what}: {e}")))?;
     }
     let per = stepstone_evaluator::evaluate::Evaluator::working_bytes(domain, kernel);
     let need = per.saturating_mul(evaluators as u64);
@@ -178,7 +180,7 @@ pub fn check_domain(
         && need > free
     {
         return Err(Failure::input(format!(
-            "rover.domain: {} rovers, {} POIs and {} steps need at least {} MiB per evaluator, {} MiB for {evaluators} (it grows with rovers squared, rovers x steps and POIs x steps); this machine has {} MiB available",
+            "{what}: {} rovers, {} POIs and {} steps need at least {} MiB per evaluator, {} MiB for {evaluators} (it grows with rovers squared, rovers x steps and POIs x steps); this machine has {} MiB available",
             domain.n_rovers(),
             domain.n_pois,
             domain.steps,
@@ -240,17 +242,17 @@ mod tests {
         let domain = |text: &str| stepstone_shared::Domain::from_toml(text).unwrap();
         let standard = domain("coupling = 3");
         let portable = Kernel::Portable;
-        assert!(check_domain(&standard, portable, 2, true).is_ok());
+        assert!(check_domain(&standard, "rover.domain", portable, 2, true).is_ok());
         // 12 policies of 45,058 weights: more than one batch sample holds, fine in-process.
         let wide = domain("coupling = 3\nhidden = 4096");
-        let err = check_domain(&wide, portable, 2, true).unwrap_err().to_string();
+        let err = check_domain(&wide, "rover.domain", portable, 2, true).unwrap_err().to_string();
         assert!(err.contains("540708 floats") && err.contains("in-process"), "{err}");
-        assert!(check_domain(&wide, portable, 2, false).is_ok());
+        assert!(check_domain(&wide, "rover.domain", portable, 2, false).is_ok());
         // The lane kernels' rover-pair table alone: 65,536^2 rows of 64 bytes, 256 GiB.
         let huge = domain("coupling = 3\nrovers = [65536]");
         assert!(stepstone_evaluator::evaluate::Evaluator::working_bytes(&huge, portable) > 1 << 38);
         if available_memory().is_some_and(|free| free < 1 << 38) {
-            let err = check_domain(&huge, portable, 1, false).unwrap_err().to_string();
+            let err = check_domain(&huge, "rover.domain", portable, 1, false).unwrap_err().to_string();
             assert!(err.contains("65536 rovers") && err.contains("MiB available"), "{err}");
         }
     }

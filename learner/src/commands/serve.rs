@@ -31,7 +31,7 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
         return Err(Failure::input("--workers: must be at least 1"));
     }
     let workers = super::processes_arg(args.workers);
-    super::check_domain(&domain, stepstone_evaluator::kernel::Kernel::best(), workers, true)?;
+    super::check_domain(&domain, "--domain", stepstone_evaluator::kernel::Kernel::best(), workers, true)?;
     let mut options = PoolOptions::new(workers);
     options.pin = !args.no_pin;
     let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
@@ -40,16 +40,15 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     let failed = vec![false; domain.n_rovers()];
     let result =
         serve(&names, &domain, args.seed, &mut |weights, kind, out| session.evaluate(weights, &failed, kind, out));
-    // The service's node is gone: remove what iceoryx2 leaves of the prefix.
-    remove_files(&names.base);
-    result.map_err(Failure::Runtime)
+    // The service's node is gone: remove what iceoryx2 leaves of the prefix, unless a client
+    // is still attached (its ports map those files, and iceoryx2 calls the storage of a
+    // service removed under it corrupted). What the last client leaves, the next server
+    // under the name removes at its start.
+    let cleaned = names.remove_files_if_unused().map_err(|e| format!("cleaning the service's files: {e}"));
+    result.and(cleaned.map(|_| ())).map_err(Failure::Runtime)
 }
 
 type Evaluate<'a> = dyn FnMut(&[f32], RewardKind, &mut [AgentOutcome]) -> anyhow::Result<()> + 'a;
-
-fn remove_files(service: &str) {
-    stepstone_shared::wire::remove_run_files(crate::ipc::files_of(service));
-}
 
 /// The service loop; returns on SIGINT or SIGTERM.
 pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Evaluate<'_>) -> Result<(), String> {

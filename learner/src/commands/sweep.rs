@@ -118,8 +118,9 @@ fn run_trials(
     kernel: Option<&str>,
 ) -> Result<(), Failure> {
     let kernel = sweep_kernel(kernel)?;
-    let (sweep, out) =
-        load_checked(file, out, &|domains| domains.iter().try_for_each(|d| super::check_domain(d, kernel, 1, false)))?;
+    let (sweep, out) = load_checked(file, out, &|domains| {
+        domains.iter().try_for_each(|d| super::check_domain(d, "rover.domain", kernel, 1, false))
+    })?;
     let stop = AtomicBool::new(false);
     let backend = InProcess { parallel_teams: false, kernel };
     for i in index..(index + count).min(sweep.trials.len()) {
