@@ -232,31 +232,29 @@ impl Evaluator {
     /// [`Evaluator::check`], with the first NaN or infinite weight named; the lane kernels
     /// find one on the way (`out` is then left partly written).
     pub fn evaluate(&mut self, batch: &Batch<'_>, out: &mut [AgentOutcome]) -> Result<(), BatchError> {
-        let checked = self.check_shape(batch, out.len())?;
-        self.run(&checked.batch, out, None)
+        self.with_own(|e, s| e.evaluate_in(s, batch, out))
     }
 
     /// [`Evaluator::evaluate`] of a batch [`Evaluator::check`] accepted (on this evaluator or
     /// a clone of it), into the `out` it was checked for.
     pub fn evaluate_checked(&mut self, checked: &Checked<'_>, out: &mut [AgentOutcome]) {
         assert_eq!(out.len(), checked.out_len, "evaluate_checked: not the `out` the batch was checked for");
-        let finite = self.run(&checked.batch, out, None);
+        let finite = self.with_own(|e, s| e.run(s, &checked.batch, out, None));
         debug_assert!(finite.is_ok(), "a checked batch's weights are finite");
     }
 
     /// [`Evaluator::evaluate`] in `scratch` in place of this evaluator's own buffers: the same
-    /// results, bit for bit. Its own buffers (and so [`Evaluator::trajectory`]) are left as
-    /// they were; the trajectory of this batch's last team stays in `scratch`.
+    /// results, bit for bit, and the evaluator is only read, so threads can share it, each
+    /// with a scratch of its own. Its own buffers (and so [`Evaluator::trajectory`]) are left
+    /// as they were.
     pub fn evaluate_in(
-        &mut self,
+        &self,
         scratch: &mut Scratch,
         batch: &Batch<'_>,
         out: &mut [AgentOutcome],
     ) -> Result<(), BatchError> {
-        std::mem::swap(&mut self.s, scratch);
-        let result = self.evaluate(batch, out);
-        std::mem::swap(&mut self.s, scratch);
-        result
+        let checked = self.check_shape(batch, out.len())?;
+        self.run(scratch, &checked.batch, out, None)
     }
 
     /// Like [`Evaluator::evaluate`], and records every team's trajectory into `trajectories`
@@ -269,13 +267,23 @@ impl Evaluator {
     ) -> Result<(), BatchError> {
         let checked = self.check_shape(batch, out.len())?;
         trajectories.resize_with(checked.teams, Trajectory::default);
-        self.run(batch, out, Some(trajectories))
+        self.with_own(|e, s| e.run(s, batch, out, Some(trajectories)))
+    }
+
+    /// `work` with this evaluator read-only and its own scratch (taken out for the call: an
+    /// empty scratch allocates nothing).
+    fn with_own<R>(&mut self, work: impl FnOnce(&Evaluator, &mut Scratch) -> R) -> R {
+        let mut s = std::mem::take(&mut self.s);
+        let result = work(self, &mut s);
+        self.s = s;
+        result
     }
 
     /// Evaluates a batch of checked shape with this evaluator's kernel; the error of its first
     /// NaN or infinite weight, if it has one.
     fn run(
-        &mut self,
+        &self,
+        s: &mut Scratch,
         batch: &Batch<'_>,
         out: &mut [AgentOutcome],
         mut record: Option<&mut [Trajectory]>,
@@ -288,9 +296,9 @@ impl Evaluator {
             }
             for (t, (weights, agents)) in batch.weights.chunks_exact(team_len).zip(out.chunks_exact_mut(n)).enumerate()
             {
-                self.evaluate_team(weights, batch.failed, batch.kind, agents);
+                self.evaluate_team_in(s, weights, batch.failed, batch.kind, agents);
                 if let Some(trajectories) = record.as_deref_mut() {
-                    trajectories[t].clone_from(&self.s.trajectory);
+                    trajectories[t].clone_from(&s.trajectory);
                 }
             }
             return Ok(());
@@ -307,7 +315,7 @@ impl Evaluator {
         for (g, (weights, agents)) in batch.weights.chunks(LANES * team_len).zip(out.chunks_mut(LANES * n)).enumerate()
         {
             teams = weights.len() / team_len;
-            if !self.s.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed) {
+            if !s.lanes.run(self.kernel, &self.domain, &self.world, weights, teams, batch.failed) {
                 // The groups before were finite: the first bad weight is in this one (where
                 // the scan finds it, as the kernel's check and the scan agree).
                 let from = g * LANES * team_len;
@@ -316,30 +324,30 @@ impl Evaluator {
                 // (its last team was the last one evaluated), or, for the first group, what
                 // `trajectory_lane` already names.
                 if g > 0 {
-                    self.s.trajectory_lane = Some(LANES - 1);
+                    s.trajectory_lane = Some(LANES - 1);
                 }
                 return Err(BatchError::non_finite(k, &self.domain));
             }
             if in_lanes {
-                let (xs, ys) = self.s.lanes.positions();
-                self.s.lane_rewards.score(wide, pois, xs, ys, n, params, batch.kind, teams, agents);
+                let (xs, ys) = s.lanes.positions();
+                s.lane_rewards.score(wide, pois, xs, ys, n, params, batch.kind, teams, agents);
             } else {
-                self.s.lanes.observe(wide, &self.world, params, teams);
+                s.lanes.observe(wide, &self.world, params, teams);
                 for (lane, team_out) in agents.chunks_exact_mut(n).enumerate() {
-                    let observed = self.s.lanes.observed(lane);
+                    let observed = s.lanes.observed(lane);
                     let types = &self.world.rover_types;
-                    self.s.rewards.score_observed(pois, n_counted, observed, types, params, batch.kind, team_out);
+                    s.rewards.score_observed(pois, n_counted, observed, types, params, batch.kind, team_out);
                 }
             }
             if let Some(trajectories) = record.as_deref_mut() {
                 for lane in 0..teams {
-                    self.s.lanes.trajectory(lane, &mut trajectories[g * LANES + lane]);
+                    s.lanes.trajectory(lane, &mut trajectories[g * LANES + lane]);
                 }
             }
         }
         if teams > 0 {
             // What [`Evaluator::trajectory`] promises: the last team's, copied when asked for.
-            self.s.trajectory_lane = Some(teams - 1);
+            s.trajectory_lane = Some(teams - 1);
         }
         Ok(())
     }
@@ -353,10 +361,22 @@ impl Evaluator {
         kind: RewardKind,
         out: &mut [AgentOutcome],
     ) -> f32 {
-        self.s.rollout.run(&self.domain, &self.world, weights, failed, &mut self.s.trajectory);
-        self.s.trajectory_lane = None;
+        self.with_own(|e, s| e.evaluate_team_in(s, weights, failed, kind, out))
+    }
+
+    /// [`Evaluator::evaluate_team`] in `s`.
+    fn evaluate_team_in(
+        &self,
+        s: &mut Scratch,
+        weights: &[f32],
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> f32 {
+        s.rollout.run(&self.domain, &self.world, weights, failed, &mut s.trajectory);
+        s.trajectory_lane = None;
         let pois = PoiView { x: &self.world.poi_x, y: &self.world.poi_y, value: &self.world.poi_value };
-        self.s.rewards.score(pois, &self.s.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
+        s.rewards.score(pois, &s.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
     }
 
     /// The trajectory of the last team rolled out. After a batch rejected for a NaN or

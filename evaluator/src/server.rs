@@ -268,7 +268,7 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
             let outcome = match verdict {
                 Err(error) => Err(error),
                 Ok(kind) => {
-                    let evaluator = &mut evaluators.get_mut(&h.world_id).expect("checked").evaluator;
+                    let evaluator = &evaluators.get(&h.world_id).expect("checked").evaluator;
                     let payload = sample.payload();
                     let weights_len = payload.len() - h.agents_per_team as usize;
                     failed.clear();

@@ -3,8 +3,9 @@
 //! implement the same traits, and results never depend on which one runs, because evaluation
 //! is a pure function of (world, weights, failures, reward kind).
 
-use rayon::prelude::*;
-use stepstone_evaluator::{Batch, Evaluator, Kernel};
+use std::sync::{Mutex, MutexGuard, PoisonError};
+
+use stepstone_evaluator::{Batch, Evaluator, Kernel, Scratch};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 /// Opens evaluation sessions, one per world.
@@ -85,7 +86,12 @@ impl Backend for InProcess {
         let evaluator = Evaluator::for_seed(domain, world_seed)
             .with_kernel(self.kernel)
             .ok_or_else(|| anyhow::anyhow!("kernel `{}` does not run on this CPU", self.kernel.name()))?;
-        Ok(Box::new(InProcessSession { evaluator, parallel: self.parallel_teams, buffer: Vec::new() }))
+        Ok(Box::new(InProcessSession {
+            evaluator,
+            parallel: self.parallel_teams,
+            scratches: Vec::new(),
+            buffer: Vec::new(),
+        }))
     }
 
     fn name(&self) -> String {
@@ -96,6 +102,9 @@ impl Backend for InProcess {
 struct InProcessSession {
     evaluator: Evaluator,
     parallel: bool,
+    /// One per task of a split batch, kept from batch to batch (a task's lane rows, rollout
+    /// and reward buffers, grown once).
+    scratches: Vec<Scratch>,
     /// Where `evaluate_with` has the teams written; reused.
     buffer: Vec<f32>,
 }
@@ -117,15 +126,43 @@ impl Session for InProcessSession {
         }
         // Checked first here, so a bad weight is named the same way whatever the tasks' order.
         self.evaluator.check(&batch, out.len())?;
-        // Whole lane groups per task, so the split never changes what a kernel computes.
+        // Lane groups handed out one at a time to as many tasks as the pool has threads, this
+        // thread one of them (a batch waits for one wake-up fewer; it is often not one of the
+        // pool's), each task in a scratch of its own that the next batch's task reuses. Whole
+        // lane groups, so the split never changes what a kernel computes: the same bits
+        // whichever task takes a group.
         let n = self.evaluator.domain().n_rovers();
         let team_len = self.evaluator.team_len();
-        let template = &self.evaluator;
-        weights.par_chunks(group * team_len).zip(out.par_chunks_mut(group * n)).try_for_each_init(
-            || template.clone(),
-            |evaluator, (teams, agents)| evaluator.evaluate(&Batch { weights: teams, failed, kind }, agents),
-        )?;
-        Ok(())
+        let groups = weights.len().div_ceil(group * team_len);
+        let tasks = rayon::current_num_threads().clamp(1, groups);
+        if self.scratches.len() < tasks {
+            self.scratches.resize_with(tasks, Scratch::new);
+        }
+        let evaluator = &self.evaluator;
+        let work = Mutex::new(weights.chunks(group * team_len).zip(out.chunks_mut(group * n)));
+        let failure = Mutex::new(None);
+        let run = |scratch: &mut Scratch| {
+            loop {
+                // Taken in a statement of its own: a `while let` would hold the lock through
+                // the evaluation.
+                let next = lock(&work).next();
+                let Some((teams, agents)) = next else { break };
+                if let Err(e) = evaluator.evaluate_in(scratch, &Batch { weights: teams, failed, kind }, agents) {
+                    lock(&failure).get_or_insert(e);
+                }
+            }
+        };
+        let (mine, others) = self.scratches[..tasks].split_first_mut().expect("at least one task");
+        rayon::in_place_scope(|scope| {
+            for scratch in others {
+                scope.spawn(|_| run(scratch));
+            }
+            run(mine);
+        });
+        match failure.into_inner().unwrap_or_else(PoisonError::into_inner) {
+            Some(e) => Err(e.into()),
+            None => Ok(()),
+        }
     }
 
     fn evaluate_with(
@@ -156,5 +193,60 @@ impl Session for InProcessSession {
         let mut out = vec![AgentOutcome::default(); self.evaluator.domain().n_rovers()];
         self.evaluator.evaluate(&Batch { weights: team, failed, kind: RewardKind::G }, &mut out)?;
         Ok(self.evaluator.trajectory().clone())
+    }
+}
+
+/// The lock of `m`, whether or not a holder panicked (what it guards stays consistent: a task
+/// takes one item at a time).
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bits(out: &[AgentOutcome]) -> Vec<u32> {
+        out.iter().flat_map(|o| [o.g.to_bits(), o.d.to_bits(), o.dpp.to_bits(), o.c, o.g_calls, o.g_computed]).collect()
+    }
+
+    /// A batch split over the pool gives the bits of one thread, whatever the pool (its
+    /// threads, whether the caller is one of them), the batch size (a part group, batches
+    /// smaller than the one before, so that kept scratches hold more than the batch) or the
+    /// setting; a bad weight is named as one thread names it.
+    #[test]
+    fn split_batches_give_one_threads_bits_and_errors() {
+        let settings = ["coupling = 3", "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 3]"];
+        for text in settings {
+            let domain = Domain::from_toml(text).unwrap();
+            let failed: Vec<bool> = (0..domain.n_rovers()).map(|j| j == 1).collect();
+            let serial = InProcess { parallel_teams: false, kernel: Kernel::best() };
+            let parallel = InProcess { parallel_teams: true, kernel: Kernel::best() };
+            let mut one = serial.open(&domain, 4).unwrap();
+            for threads in [1, 2, 3, 5] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let mut split = parallel.open(&domain, 4).unwrap();
+                for (round, teams) in [37usize, 200, 17, 33, 1, 64].into_iter().enumerate() {
+                    let kind = [RewardKind::Dpp, RewardKind::G, RewardKind::D][round % 3];
+                    let weights = crate::bench::random_weights(&domain, teams, round as u64);
+                    let mut want = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+                    one.evaluate(&weights, &failed, kind, &mut want).unwrap();
+                    let mut got = vec![AgentOutcome::default(); want.len()];
+                    // From a thread of the pool, and (on the global pool) from outside one.
+                    pool.install(|| split.evaluate(&weights, &failed, kind, &mut got)).unwrap();
+                    assert_eq!(bits(&got), bits(&want), "{text}: {threads} threads, {teams} teams");
+                    got.fill(AgentOutcome::default());
+                    split.evaluate(&weights, &failed, kind, &mut got).unwrap();
+                    assert_eq!(bits(&got), bits(&want), "{text}: global pool, {teams} teams");
+                    if teams > 16 {
+                        let mut bad = weights.clone();
+                        bad[weights.len() - 5] = f32::NAN;
+                        let want = one.evaluate(&bad, &failed, kind, &mut got).unwrap_err();
+                        let split_error = pool.install(|| split.evaluate(&bad, &failed, kind, &mut got)).unwrap_err();
+                        assert_eq!(format!("{split_error:#}"), format!("{want:#}"));
+                    }
+                }
+            }
+        }
     }
 }
