@@ -115,6 +115,10 @@ pub struct ServeArgs {
     /// Do not pin evaluator processes to cores.
     #[arg(long)]
     pub no_pin: bool,
+    /// Evaluate in this process on `--workers` threads (each request's teams split over them),
+    /// with no evaluator processes: two process wake-ups fewer per request.
+    #[arg(long)]
+    pub in_process: bool,
 }
 
 #[derive(Debug, clap::Args)]

@@ -24,8 +24,13 @@ impl Drop for Server {
 }
 
 fn serve(service: &str) -> Server {
+    serve_with(service, &[])
+}
+
+fn serve_with(service: &str, more: &[&str]) -> Server {
     let child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
         .args(["serve", "--service", service, "--seed", "9", "--workers", "2"])
+        .args(more)
         .env("STEPSTONE_EVALUATOR", evaluator_exe())
         .stderr(Stdio::null())
         .spawn()
@@ -102,4 +107,37 @@ fn a_dead_server_fails_the_waiting_client_quickly() {
     // A killed server cannot clean up; the next server under the name would. Tidy here.
     drop(client);
     stepstone_shared::wire::remove_run_files(stepstone::ipc::files_of(&service));
+}
+
+#[test]
+fn an_in_process_server_gives_the_same_rewards_with_no_evaluator_processes() {
+    let service = format!("rsin-{}", std::process::id());
+    let server = serve_with(&service, &["--in-process"]);
+    let mut client = connect(&service);
+    let domain = Domain::from_toml("coupling = 3").unwrap();
+    let mut local = InProcess::new().open(&domain, 9).unwrap();
+    // One lane group, two, and a part group; D++ and G.
+    for (teams, kind) in [(1usize, RewardKind::Dpp), (30, RewardKind::Dpp), (77, RewardKind::G)] {
+        let weights: Vec<f32> = (0..teams * 12 * 101).map(|k| ((k * 7919 % 2003) as f32 / 1000.0) - 1.0).collect();
+        let mut served = Vec::new();
+        client.evaluate(&weights, kind, &mut served).unwrap();
+        let mut want = vec![AgentOutcome::default(); teams * 12];
+        local.evaluate(&weights, &[false; 12], kind, &mut want).unwrap();
+        assert_eq!(served, want, "{teams} teams");
+    }
+    let mut nan = vec![0.5f32; 2 * 12 * 101];
+    nan[12 * 101 + 3] = f32::NAN;
+    let err = client.evaluate(&nan, RewardKind::Dpp, &mut Vec::new()).unwrap_err().to_string();
+    assert!(err.contains("NaN"), "{err}");
+    // No evaluator processes: the server has no children.
+    let pid = server.0.id();
+    let children: Vec<String> = std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .map(|task| std::fs::read_to_string(task.unwrap().path().join("children")).unwrap())
+        .collect();
+    assert!(!children.is_empty());
+    assert!(children.iter().all(|c| c.trim().is_empty()), "the in-process server has children: {children:?}");
+    drop(client);
+    drop(server);
+    assert!(stepstone::ipc::files_of(&service).is_empty(), "{:?}", stepstone::ipc::files_of(&service));
 }

@@ -80,7 +80,7 @@ pub fn evaluate(args: &crate::cli::EvaluateArgs) -> Result<(), Failure> {
 }
 
 /// The CPUs this process may use.
-fn cpus() -> usize {
+pub(crate) fn cpus() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 

@@ -9,7 +9,7 @@ use stepstone_shared::wire::{MAGIC, RequestHeader, ResponseHeader, ServiceNames,
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 use crate::cli::ServeArgs;
-use crate::eval::Backend;
+use crate::eval::{Backend, InProcess};
 use crate::failure::Failure;
 use crate::ipc::{PoolOptions, ProcessPool};
 
@@ -30,16 +30,42 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     if args.workers == Some(0) {
         return Err(Failure::input("--workers: must be at least 1"));
     }
-    let workers = super::processes_arg(args.workers);
-    super::check_domain(&domain, "--domain", stepstone_evaluator::kernel::Kernel::best(), workers, true)?;
-    let mut options = PoolOptions::new(workers);
-    options.pin = !args.no_pin;
-    let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-    pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-    let mut session = pool.open(&domain, args.seed).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+    let kernel = stepstone_evaluator::kernel::Kernel::best();
+    // What evaluates: a pool of threads, or of evaluator processes (kept until the end).
+    let (mut threads, mut processes) = (None, None);
+    let mut session = if args.in_process {
+        let n = args.workers.unwrap_or_else(super::cpus);
+        super::check_domain(&domain, "--domain", kernel, n, false)?;
+        threads = Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .map_err(|e| Failure::runtime(format!("thread pool: {e}")))?,
+        );
+        InProcess { parallel_teams: true, kernel }.open(&domain, args.seed)
+    } else {
+        let workers = super::processes_arg(args.workers);
+        super::check_domain(&domain, "--domain", kernel, workers, true)?;
+        let mut options = PoolOptions::new(workers);
+        options.pin = !args.no_pin;
+        let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        let session = pool.open(&domain, args.seed);
+        processes = Some(pool);
+        session
+    }
+    .map_err(|e| Failure::runtime(format!("{e:#}")))?;
     let failed = vec![false; domain.n_rovers()];
-    let result =
-        serve(&names, &domain, args.seed, &mut |weights, kind, out| session.evaluate(weights, &failed, kind, out));
+    let mut evaluate = |weights: &[f32], kind, out: &mut [AgentOutcome]| session.evaluate(weights, &failed, kind, out);
+    let result = match &threads {
+        // The service loop on one of the pool's threads: a request's teams are split over the
+        // pool with that thread taking its share (see `InProcess`).
+        Some(pool) => pool.install(|| serve(&names, &domain, args.seed, &mut evaluate)),
+        None => serve(&names, &domain, args.seed, &mut evaluate),
+    };
+    // The session before the processes it sends to (as a run ends).
+    drop(session);
+    drop(processes);
     // The service's node is gone: remove what iceoryx2 leaves of the prefix, unless a client
     // is still attached (its ports map those files, and iceoryx2 calls the storage of a
     // service removed under it corrupted). What the last client leaves, the next server
