@@ -37,9 +37,9 @@ def remove_files(service: str) -> None:
                 path.unlink(missing_ok=True)
 
 
-def start_server(service: str, domain: pathlib.Path, seed: int = 3):
+def start_server(service: str, domain: pathlib.Path, seed: int = 3, more=()):
     proc = subprocess.Popen(
-        [stepstone_binary(), "serve", "--service", service, "--domain", str(domain), "--seed", str(seed), "--workers", "2"],
+        [stepstone_binary(), "serve", "--service", service, "--domain", str(domain), "--seed", str(seed), "--workers", "2", *more],
         stderr=subprocess.PIPE,
         text=True,
     )
@@ -51,12 +51,13 @@ def start_server(service: str, domain: pathlib.Path, seed: int = 3):
 DOMAIN = "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 3]\n"
 
 
-@pytest.fixture()
-def server(tmp_path):
+@pytest.fixture(params=[(), ("--in-process",)], ids=["processes", "in-process"])
+def server(tmp_path, request):
+    """A server with evaluator processes, and one that evaluates on its own threads."""
     domain = tmp_path / "domain.toml"
     domain.write_text(DOMAIN)
     service = f"py-{os.getpid()}-{time.monotonic_ns() % 100000}"
-    proc = start_server(service, domain)
+    proc = start_server(service, domain, more=request.param)
     yield service, domain, proc
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
