@@ -127,7 +127,8 @@ impl Scratch {
     }
 }
 
-/// Evaluates teams in one world. Cheap to clone: one per thread or process.
+/// Evaluates teams in one world. Cheap to clone; threads can also share one, each evaluating
+/// in a [`Scratch`] of its own ([`Evaluator::evaluate_in`]).
 #[derive(Clone, Debug)]
 pub struct Evaluator {
     domain: Domain,
@@ -379,7 +380,8 @@ impl Evaluator {
         s.rewards.score(pois, &s.trajectory, &self.world.rover_types, &self.domain.reward, kind, out)
     }
 
-    /// The trajectory of the last team rolled out. After a batch rejected for a NaN or
+    /// The trajectory of the last team rolled out in this evaluator's own buffers (not by
+    /// [`Evaluator::evaluate_in`]). After a batch rejected for a NaN or
     /// infinite weight, that is the last team before the lane group that holds it (the lane
     /// kernels roll out group by group), or, with the scalar kernel (which checks every weight
     /// first), the last team of the batch before.
