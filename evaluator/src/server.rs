@@ -36,8 +36,11 @@ pub struct ServeOptions {
 }
 
 /// How long an evaluator keeps a world no batch uses. A run sends one world per trial, and
-/// each kept world holds an evaluator and its buffers (about 100 KB at the standard setting;
-/// a process that kept every world of a 3000-trial run grew to 300 MB). A batch for a
+/// each kept world holds an evaluator: its domain, world and a trajectory's worth of
+/// positions (the buffers it works in are the process's one [`Scratch`]). When each world
+/// also had its own buffers, about 100 KB at the standard setting, a process that kept every
+/// world of a 3000-trial run grew to 300 MB; without them a few KB a world still add up
+/// over a run of any length. A batch for a
 /// forgotten world is answered `UnknownWorld`, and its session publishes the world again: a
 /// world forgotten too early costs a round trip and a rebuild, never a different result.
 pub const FORGET_WORLDS_AFTER: Duration = Duration::from_secs(2);

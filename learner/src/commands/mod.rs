@@ -118,11 +118,11 @@ impl EvaluationPlan {
 
     /// Checks, before any work, that every domain of a run can be evaluated the way this
     /// plan evaluates (in-process if `in_process`, or if the plan says so): see
-    /// [`check_domain`].
-    pub fn check(&self, domains: &[&stepstone_shared::Domain], in_process: bool) -> Result<(), Failure> {
+    /// [`check_domain`], whose errors name the domains `what`.
+    pub fn check(&self, domains: &[&stepstone_shared::Domain], what: &str, in_process: bool) -> Result<(), Failure> {
         let in_process = self.in_process || in_process;
         let evaluators = if in_process { self.workers } else { self.processes };
-        domains.iter().try_for_each(|domain| check_domain(domain, "rover.domain", self.kernel, evaluators, !in_process))
+        domains.iter().try_for_each(|domain| check_domain(domain, what, self.kernel, evaluators, !in_process))
     }
 
     /// Starts the backend: in-process (`parallel_teams` splits batches over threads), or a

@@ -25,7 +25,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     // The stateless domain has no rollouts to hand out: it always runs in-process.
     let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
     let domains: Vec<_> = experiment.rover_domains().collect();
-    plan.check(&domains, stateless)?;
+    plan.check(&domains, "rover.domain", stateless)?;
     let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
     results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
         .map_err(|e| Failure::input(format!("{}: {e}", dir.join("config.toml").display())))?;

@@ -1,6 +1,7 @@
 //! `stepstone serve`: a long-lived fitness service for other optimisers (protocol in
 //! `docs/protocol.md`). Requests come in over iceoryx2 from any number of clients; each is
-//! evaluated by a pool of pinned evaluator processes and answered, in the order it arrived.
+//! evaluated by a pool of pinned evaluator processes (or, `--in-process`, on the server's own
+//! threads) and answered, in the order it arrived.
 
 use std::time::{Duration, Instant};
 
@@ -9,9 +10,7 @@ use stepstone_shared::wire::{MAGIC, RequestHeader, ResponseHeader, ServiceNames,
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 use crate::cli::ServeArgs;
-use crate::eval::{Backend, InProcess};
 use crate::failure::Failure;
-use crate::ipc::{PoolOptions, ProcessPool};
 
 /// Most clients one service takes at once.
 pub const MAX_CLIENTS: usize = 32;
@@ -30,31 +29,23 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     if args.workers == Some(0) {
         return Err(Failure::input("--workers: must be at least 1"));
     }
-    let kernel = stepstone_evaluator::kernel::Kernel::best();
-    // What evaluates: a pool of threads, or of evaluator processes (kept until the end).
-    let (mut threads, mut processes) = (None, None);
-    let mut session = if args.in_process {
-        let n = args.workers.unwrap_or_else(super::cpus);
-        super::check_domain(&domain, "--domain", kernel, n, false)?;
-        threads = Some(
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .map_err(|e| Failure::runtime(format!("thread pool: {e}")))?,
-        );
-        InProcess { parallel_teams: true, kernel }.open(&domain, args.seed)
+    let plan = super::EvaluationPlan {
+        workers: args.workers.unwrap_or_else(super::cpus),
+        processes: super::processes_arg(args.workers),
+        kernel: stepstone_evaluator::kernel::Kernel::best(),
+        in_process: args.in_process,
+        pin: !args.no_pin,
+    };
+    plan.check(&[&domain], "--domain", false)?;
+    // In-process, each request's lane groups split over the threads.
+    let super::Started { backend, workers, .. } = plan.start(false, true, None)?;
+    let threads = if args.in_process {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(workers).build();
+        Some(pool.map_err(|e| Failure::runtime(format!("thread pool: {e}")))?)
     } else {
-        let workers = super::processes_arg(args.workers);
-        super::check_domain(&domain, "--domain", kernel, workers, true)?;
-        let mut options = PoolOptions::new(workers);
-        options.pin = !args.no_pin;
-        let pool = ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-        pool.wait_for_evaluators(workers, Duration::from_secs(20)).map_err(|e| Failure::runtime(format!("{e:#}")))?;
-        let session = pool.open(&domain, args.seed);
-        processes = Some(pool);
-        session
-    }
-    .map_err(|e| Failure::runtime(format!("{e:#}")))?;
+        None
+    };
+    let mut session = backend.open(&domain, args.seed).map_err(|e| Failure::runtime(format!("{e:#}")))?;
     let failed = vec![false; domain.n_rovers()];
     let mut evaluate = |weights: &[f32], kind, out: &mut [AgentOutcome]| session.evaluate(weights, &failed, kind, out);
     let result = match &threads {
@@ -63,9 +54,9 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
         Some(pool) => pool.install(|| serve(&names, &domain, args.seed, &mut evaluate)),
         None => serve(&names, &domain, args.seed, &mut evaluate),
     };
-    // The session before the processes it sends to (as a run ends).
+    // The session before the evaluator processes it sends to (as a run ends).
     drop(session);
-    drop(processes);
+    drop(backend);
     // The service's node is gone: remove what iceoryx2 leaves of the prefix, unless a client
     // is still attached (its ports map those files, and iceoryx2 calls the storage of a
     // service removed under it corrupted). What the last client leaves, the next server

@@ -61,7 +61,7 @@ fn sweep_kernel(name: Option<&str>) -> Result<Kernel, Failure> {
 fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     let mut plan = super::EvaluationPlan::from_args(&args.evaluation)?;
     plan.kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
-    let (sweep, out) = load_checked(file, args.out.as_deref(), &|domains| plan.check(domains, false))?;
+    let (sweep, out) = load_checked(file, args.out.as_deref(), &|domains| plan.check(domains, "rover.domain", false))?;
     let missing = sweep.missing(&out);
     let log = Log::new(missing.len(), &sweep.file.name);
     log.line(&format!(
