@@ -259,6 +259,8 @@ fn evaluator_command(options: &PoolOptions) -> anyhow::Result<Command> {
 /// Parts bigger than this many bytes are copied with streaming stores (see [`copy_weights`]):
 /// twice a core's L2 on the AMD EPYC (512 KB), half of it on the Intel Xeon (2 MB). A
 /// standard batch's part (132 KB) stays below, a 3000-team batch's parts (2 MB each) go above.
+/// Other architectures copy every part with `memcpy`.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const STREAM_ABOVE: usize = 1 << 20;
 
 /// Copies `src` to `dst` (`src.len()` floats, not overlapping). A big part (see
