@@ -682,10 +682,9 @@ impl Backend for ProcessPool {
     }
 
     fn name(&self) -> String {
-        format!(
-            "{} evaluator processes over iceoryx2 (service {})",
-            self.shared.options.processes, self.shared.names.base
-        )
+        let processes = self.shared.options.processes;
+        let plural = if processes == 1 { "" } else { "es" };
+        format!("{processes} evaluator process{plural} over iceoryx2 (service {})", self.shared.names.base)
     }
 }
 

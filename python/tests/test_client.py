@@ -45,6 +45,9 @@ def start_server(service: str, domain: pathlib.Path, seed: int = 3, more=()):
     )
     line = proc.stderr.readline()
     assert "serving" in line, line
+    # The start-up line says how requests are evaluated.
+    how = "in-process on 2 threads" if "--in-process" in more else "2 evaluator processes over iceoryx2"
+    assert how in line, line
     return proc
 
 

@@ -45,14 +45,19 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     } else {
         None
     };
+    let evaluation = match &threads {
+        Some(_) => format!("in-process on {workers} thread{}", if workers == 1 { "" } else { "s" }),
+        None => backend.name(),
+    };
+    let evaluation = format!("{evaluation}, kernel {}", plan.kernel.name());
     let mut session = backend.open(&domain, args.seed).map_err(|e| Failure::runtime(format!("{e:#}")))?;
     let failed = vec![false; domain.n_rovers()];
     let mut evaluate = |weights: &[f32], kind, out: &mut [AgentOutcome]| session.evaluate(weights, &failed, kind, out);
     let result = match &threads {
         // The service loop on one of the pool's threads: a request's teams are split over the
         // pool with that thread taking its share (see `InProcess`).
-        Some(pool) => pool.install(|| serve(&names, &domain, args.seed, &mut evaluate)),
-        None => serve(&names, &domain, args.seed, &mut evaluate),
+        Some(pool) => pool.install(|| serve(&names, &domain, args.seed, &evaluation, &mut evaluate)),
+        None => serve(&names, &domain, args.seed, &evaluation, &mut evaluate),
     };
     // The session before the evaluator processes it sends to (as a run ends).
     drop(session);
@@ -67,8 +72,15 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
 
 type Evaluate<'a> = dyn FnMut(&[f32], RewardKind, &mut [AgentOutcome]) -> anyhow::Result<()> + 'a;
 
-/// The service loop; returns on SIGINT or SIGTERM.
-pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Evaluate<'_>) -> Result<(), String> {
+/// The service loop; returns on SIGINT or SIGTERM. `evaluation` says in the start-up line how
+/// requests are evaluated.
+pub fn serve(
+    names: &ServiceNames,
+    domain: &Domain,
+    seed: u64,
+    evaluation: &str,
+    evaluate: &mut Evaluate<'_>,
+) -> Result<(), String> {
     let config = names.config()?;
     // A server that crashed under this name left files behind; with no live node on the
     // prefix, nobody uses them.
@@ -122,7 +134,8 @@ pub fn serve(names: &ServiceNames, domain: &Domain, seed: u64, evaluate: &mut Ev
     let (n, nw) = (domain.n_rovers(), domain.n_weights());
     let pid = std::process::id();
     log(&format!(
-        "serving `{}` (pid {}): {n} rovers x {nw} weights per team, {} POIs, requirements {:?}, world seed {seed}",
+        "serving `{}` (pid {}): {n} rovers x {nw} weights per team, {} POIs, requirements {:?}, world seed {seed}; \
+         {evaluation}",
         names.base, pid, domain.n_pois, domain.reward.requirements
     ));
     let mut outcomes: Vec<AgentOutcome> = Vec::new();
