@@ -113,7 +113,7 @@ pub struct ServeArgs {
     #[arg(long, default_value = "stepstone")]
     pub service: String,
     /// Do not pin evaluator processes to cores.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "in_process")]
     pub no_pin: bool,
     /// Evaluate in this process on `--workers` threads (each request's teams split over them),
     /// with no evaluator processes: two process wake-ups fewer per request.
@@ -214,7 +214,7 @@ pub struct RunArgs {
     pub evaluation: EvaluationArgs,
     /// The iceoryx2 service name of this run, so that `stepstone-evaluator --service NAME`
     /// started by hand can attach [default: a fresh name per run].
-    #[arg(long)]
+    #[arg(long, conflicts_with = "in_process")]
     pub service: Option<String>,
     /// Do not draw plots.
     #[arg(long)]
@@ -232,7 +232,7 @@ pub struct EvaluationArgs {
     #[arg(long)]
     pub in_process: bool,
     /// Do not pin evaluator processes to cores.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "in_process")]
     pub no_pin: bool,
     /// The rollout kernel [default: the fastest this CPU runs]: scalar, baseline, portable
     /// (exact: the same bits on every machine), avx2, avx512 (fast: deterministic on one CPU

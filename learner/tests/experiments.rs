@@ -164,6 +164,17 @@ fn bad_experiments_fail_with_exit_2_before_any_work() {
         assert!(err.contains(field), "{text}: {err}");
         assert!(!out_dir.exists(), "{text}: work started");
     }
+    // Options for evaluator processes with --in-process, which has none: named, not ignored.
+    for (more, named) in [(["--no-pin"], "--no-pin"), (["--service=s"], "--service")] {
+        let out_dir = base.join("never");
+        let mut args = vec!["run", "fig5.3", "--in-process", "--out", out_dir.to_str().unwrap()];
+        args.extend(more);
+        let out = stepstone(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(named) && err.contains("--in-process"), "{args:?}: {err}");
+        assert!(!out_dir.exists(), "{args:?}: work started");
+    }
     let out = stepstone(&["run", "fig9.9"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("preset"));

@@ -141,3 +141,18 @@ fn an_in_process_server_gives_the_same_rewards_with_no_evaluator_processes() {
     drop(server);
     assert!(stepstone::ipc::files_of(&service).is_empty(), "{:?}", stepstone::ipc::files_of(&service));
 }
+
+/// `--no-pin` is about evaluator processes, which `--in-process` has none of: the two together
+/// are refused, naming both, before any service exists.
+#[test]
+fn no_pin_with_in_process_is_refused() {
+    let service = format!("rsnopin-{}", std::process::id());
+    let out = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+        .args(["serve", "--service", &service, "--in-process", "--no-pin"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--no-pin") && err.contains("--in-process"), "{err}");
+    assert!(stepstone::ipc::files_of(&service).is_empty());
+}
