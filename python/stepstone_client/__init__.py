@@ -238,7 +238,13 @@ class Client:
                     if h.version != VERSION:
                         raise StepstoneError(f"protocol version mismatch: server {h.version}, client {VERSION}")
                     if h.status != 0:
-                        raise RequestRejected(h.status, f"request rejected: {ERRORS.get(h.status, 'error ' + str(h.status))}")
+                        message = f"request rejected: {ERRORS.get(h.status, 'error ' + str(h.status))}"
+                        if h.status == 7:
+                            message += (
+                                f": sent {teams} x {agents} x {per_agent}, the server takes teams x"
+                                f" {self.agents} x {self.weights_per_agent} (at most 100000 teams)"
+                            )
+                        raise RequestRejected(h.status, message)
                     count = h.team_count * h.agents_per_team
                     outcomes = np.empty(count, dtype=OUTCOME_DTYPE)
                     if count:

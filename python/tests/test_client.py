@@ -109,7 +109,7 @@ def test_bad_requests_get_errors_and_the_server_keeps_serving(server):
         bad[1, 2, 3] = np.nan
         with pytest.raises(RequestRejected, match="NaN"):
             client.evaluate(bad)
-        with pytest.raises(RequestRejected, match="domain"):
+        with pytest.raises(RequestRejected, match=r"domain .*: sent 2 x 9 x 7, the server takes teams x 9 x 101"):
             client.evaluate(np.zeros((2, client.agents, 7), dtype=np.float32))
         with pytest.raises(ValueError):
             client.evaluate(good, reward="E")
