@@ -70,6 +70,12 @@ impl Sweep {
         if file.experiments.is_empty() {
             return Err(ConfigError::new("experiments", "name at least one preset or experiment file"));
         }
+        // A value listed twice would make two cells of one name: the same trials run twice, and
+        // both aggregated into one results folder.
+        repeated("experiments", &file.experiments)?;
+        repeated("seeds", &file.seeds)?;
+        repeated("grid.coupling", &file.grid.coupling)?;
+        repeated("grid.rovers", &file.grid.rovers)?;
         let base = path.parent().unwrap_or(Path::new("."));
         let seeds: Vec<Option<u64>> =
             if file.seeds.is_empty() { vec![None] } else { file.seeds.iter().map(|&s| Some(s)).collect() };
@@ -127,6 +133,16 @@ impl Sweep {
                         }
                         if let Some(n) = n {
                             name.push_str(&format!("-rovers{n}"));
+                        }
+                        if let Some(other) = cells.iter().find(|c: &&Cell| c.name == name) {
+                            return Err(ConfigError::new(
+                                format!("experiments[{spec}]"),
+                                format!(
+                                    "its cell `{name}` is also a cell of another experiment named `{}`: \
+                                     give the experiments different names",
+                                    other.experiment.name
+                                ),
+                            ));
                         }
                         cells.push(Cell { name, experiment });
                     }
@@ -291,6 +307,16 @@ pub fn slurm_script(
         out = out.display(),
         kernel = kernel.name(),
     )
+}
+
+/// An error naming `field` if a value of `values` is listed twice.
+fn repeated<T: PartialEq + std::fmt::Display>(field: &str, values: &[T]) -> Result<(), ConfigError> {
+    for (i, value) in values.iter().enumerate() {
+        if values[..i].contains(value) {
+            return Err(ConfigError::new(field, format!("`{value}` is listed twice")));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

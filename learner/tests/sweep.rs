@@ -153,11 +153,22 @@ fn sweeps_larger_than_max_array_size_are_split() {
 fn bad_sweeps_fail_with_exit_2() {
     let dir = temp("bad");
     let path = dir.join("bad.toml");
+    for file in ["e1.toml", "e2.toml"] {
+        let experiment = "name = \"same\"\nrewards = [\"G\"]\n[rover.domain]\nrovers = [4]\npois = 4\ncoupling = 2\n";
+        std::fs::write(dir.join(file), experiment).unwrap();
+    }
     for (text, needle) in [
         ("name = \"x\"\nexperiments = []\n", "experiments"),
         ("name = \"x\"\nexperiments = [\"fig9.9\"]\n", "fig9.9"),
         ("name = \"x\"\nexperiments = [\"fig4.3\"]\nseedz = [1]\n", "seedz"),
         ("name = \"x\"\nexperiments = [\"fig4.3\"]\n[grid]\ncoupling = [2]\n", "already sweeps"),
+        // A value listed twice: two cells of one name, which would run the same trials twice.
+        ("name = \"x\"\nexperiments = [\"fig4.3\"]\nseeds = [1, 2, 1]\n", "seeds: `1` is listed twice"),
+        ("name = \"x\"\nexperiments = [\"fig4.3\", \"fig4.3\"]\n", "experiments: `fig4.3` is listed twice"),
+        ("name = \"x\"\nexperiments = [\"fig5.3\"]\n[grid]\ncoupling = [2, 2]\n", "grid.coupling: `2`"),
+        ("name = \"x\"\nexperiments = [\"fig5.3\"]\n[grid]\nrovers = [4, 6, 4]\n", "grid.rovers: `4`"),
+        // Two experiment files of one name.
+        ("name = \"x\"\nexperiments = [\"e1.toml\", \"e2.toml\"]\n", "another experiment named `same`"),
         // A team too big for an evaluator process's samples: refused before the folder is made.
         ("name = \"x\"\nexperiments = [\"fig5.3\"]\n[grid]\nrovers = [30000]\n", "in-process"),
     ] {
