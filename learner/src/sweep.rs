@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
+use stepstone_evaluator::Kernel;
 use stepstone_shared::ConfigError;
 
 use crate::eval::Backend;
@@ -307,6 +308,102 @@ pub fn slurm_script(
         out = out.display(),
         kernel = kernel.name(),
     )
+}
+
+/// What a sweep's folder records of the sweep its trial files belong to, in `sweep.json`:
+/// every cell's name and resolved experiment, and the kernel the trials run with. Trial files
+/// are numbered, so a changed sweep file (another seed, grid value, generation count) run into
+/// the same folder would take the old files for its own trials; with the record it is refused.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub name: String,
+    pub kernel: String,
+    pub cells: Vec<ManifestCell>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ManifestCell {
+    pub name: String,
+    /// The cell's resolved experiment ([`crate::results::config_toml`]).
+    pub config: String,
+}
+
+impl Sweep {
+    /// The record of the sweep in its folder `out`.
+    pub fn manifest_path(out: &Path) -> PathBuf {
+        out.join("sweep.json")
+    }
+
+    fn manifest(&self, kernel: Kernel) -> Manifest {
+        Manifest {
+            name: self.file.name.clone(),
+            kernel: kernel.name().to_string(),
+            cells: self
+                .cells
+                .iter()
+                .map(|c| ManifestCell { name: c.name.clone(), config: crate::results::config_toml(&c.experiment) })
+                .collect(),
+        }
+    }
+
+    /// Checks that the folder `out` holds this sweep's trials (or none yet). With `kernel`
+    /// (the commands that run trials) the kernel must give the recorded one's bits (the same
+    /// kernel, or both exact), and a folder with no record yet gets this sweep's.
+    pub fn claim_folder(&self, out: &Path, kernel: Option<Kernel>) -> Result<(), String> {
+        let path = Sweep::manifest_path(out);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                let Some(kernel) = kernel else { return Ok(()) };
+                let text = serde_json::to_string_pretty(&self.manifest(kernel)).map_err(|e| e.to_string())?;
+                // A name of this process's own: array tasks may write the record at once (the
+                // same text), and each rename is of a whole file.
+                let tmp = out.join(format!("sweep.json.{}.tmp", std::process::id()));
+                return std::fs::write(&tmp, text)
+                    .and_then(|()| std::fs::rename(&tmp, &path))
+                    .map_err(|e| format!("{}: {e}", path.display()));
+            }
+            Err(e) => return Err(format!("{}: {e}", path.display())),
+        };
+        let recorded: Manifest =
+            serde_json::from_str(&text).map_err(|e| format!("{}: not a sweep's record: {e}", path.display()))?;
+        let another = |what: String| {
+            format!(
+                "{} holds the trials of another sweep ({what}); give this one another --out, or remove the folder \
+                 to start over",
+                out.display()
+            )
+        };
+        let mine = self.manifest(kernel.unwrap_or(Kernel::Portable));
+        for (k, (a, b)) in recorded.cells.iter().zip(&mine.cells).enumerate() {
+            if a.name != b.name {
+                return Err(another(format!("its cell {k} is `{}`, this sweep's `{}`", a.name, b.name)));
+            }
+            if a.config != b.config {
+                return Err(another(format!("cell `{}` differs: generations, trials or a parameter changed", a.name)));
+            }
+        }
+        if recorded.cells.len() != mine.cells.len() {
+            return Err(another(format!("{} cells, this sweep {}", recorded.cells.len(), mine.cells.len())));
+        }
+        if let Some(kernel) = kernel {
+            let same_bits = match Kernel::from_name(&recorded.kernel) {
+                Some(r) => r == kernel || (r.exact() && kernel.exact()),
+                None => false,
+            };
+            if !same_bits {
+                return Err(format!(
+                    "{}: its trials ran with kernel `{}`, whose bits `{}` does not give: pass --kernel {} (or use \
+                     another --out)",
+                    out.display(),
+                    recorded.kernel,
+                    kernel.name(),
+                    recorded.kernel
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// An error naming `field` if a value of `values` is listed twice.

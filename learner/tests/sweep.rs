@@ -184,3 +184,56 @@ fn bad_sweeps_fail_with_exit_2() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The folder records its sweep (`sweep.json`): a changed sweep file run, inspected or
+/// aggregated into it is refused, naming what changed, and its trial files are left as they
+/// were; a kernel with other bits is refused, an exact one with the same bits is not.
+#[test]
+fn a_changed_sweep_is_refused_in_the_folder_of_the_old_one() {
+    let dir = temp("changed");
+    let file = sweep_file(&dir, 4);
+    let (f, out) = (file.to_str().unwrap(), dir.join("o"));
+    let o = out.to_str().unwrap();
+    ok(&["sweep", f, "--out", o, "--in-process", "--workers", "2"]);
+    assert!(out.join("sweep.json").exists());
+    let before: Vec<(PathBuf, Vec<u8>)> =
+        trial_files(&out).into_iter().map(|p| (p.clone(), std::fs::read(p).unwrap())).collect();
+    assert!(!before.is_empty());
+    let original = std::fs::read_to_string(&file).unwrap();
+    for (changed, needle) in [
+        (original.replace("generations = 4", "generations = 5"), "differs"),
+        (original.replace("seeds = [4, 5]", "seeds = [4, 6]"), "this sweep's `r-seed6-coupling2`"),
+        (original.replace("coupling = [2, 3]", "coupling = [2, 3, 4]"), "its cell 2 is `r-seed5-coupling2`"),
+        (original.replace("[\"exp.toml\", \"fig4.2\"]", "[\"exp.toml\"]"), "8 cells, this sweep 4"),
+    ] {
+        std::fs::write(&file, &changed).unwrap();
+        for args in [
+            vec!["sweep", f, "--out", o, "--in-process", "--workers", "2"],
+            vec!["sweep", "status", f, "--out", o],
+            vec!["sweep", "aggregate", f, "--out", o, "--no-plots"],
+            vec!["sweep", "run-trial", f, "--out", o, "--index", "0", "--count", "1"],
+            vec!["sweep", f, "--out", o, "--slurm"],
+        ] {
+            let run = stepstone(&args);
+            let err = String::from_utf8_lossy(&run.stderr);
+            assert_eq!(run.status.code(), Some(2), "{args:?}: {err}");
+            assert!(err.contains("another sweep") && err.contains(needle), "{args:?}: {err}");
+        }
+    }
+    let after: Vec<(PathBuf, Vec<u8>)> =
+        trial_files(&out).into_iter().map(|p| (p.clone(), std::fs::read(p).unwrap())).collect();
+    assert_eq!(before, after, "a refused sweep touched the trial files");
+    assert!(!out.join("slurm").exists(), "a refused sweep wrote its Slurm script");
+    // The sweep itself again: nothing to run, with an exact kernel of the same bits too.
+    std::fs::write(&file, &original).unwrap();
+    ok(&["sweep", f, "--out", o, "--in-process", "--workers", "2"]);
+    ok(&["sweep", f, "--out", o, "--in-process", "--workers", "2", "--kernel", "scalar"]);
+    ok(&["sweep", "aggregate", f, "--out", o, "--no-plots"]);
+    if stepstone_evaluator::Kernel::Avx2.available() {
+        let run = stepstone(&["sweep", f, "--out", o, "--in-process", "--kernel", "avx2"]);
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert_eq!(run.status.code(), Some(2), "{err}");
+        assert!(err.contains("kernel `portable`") && err.contains("--kernel portable"), "{err}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

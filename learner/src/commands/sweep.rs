@@ -31,21 +31,27 @@ pub fn run(args: &SweepArgs) -> Result<(), Failure> {
     }
 }
 
+/// The sweep and its folder, for the commands that only read trials: the folder must hold
+/// this sweep's trials, or none.
 fn load(file: &Path, out: Option<&Path>) -> Result<(Sweep, PathBuf), Failure> {
-    load_checked(file, out, &|_| Ok(()))
+    load_checked(file, out, &|_| Ok(()), None)
 }
 
-/// [`load`], with `check` run on the sweep before its folder is made.
+/// [`load`], with `check` run on the sweep before its folder is made; with `kernel` (the
+/// commands that run trials, with that kernel) the folder records the sweep if it does not yet
+/// ([`Sweep::claim_folder`]).
 fn load_checked(
     file: &Path,
     out: Option<&Path>,
     check: &dyn Fn(&[&stepstone_shared::Domain]) -> Result<(), Failure>,
+    kernel: Option<Kernel>,
 ) -> Result<(Sweep, PathBuf), Failure> {
     let sweep = Sweep::load(file).map_err(|e| Failure::input(format!("{}: {e}", file.display())))?;
     let domains: Vec<_> = sweep.cells.iter().flat_map(|cell| cell.experiment.rover_domains()).collect();
     check(&domains)?;
     let out = out.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("results/sweeps").join(&sweep.file.name));
     std::fs::create_dir_all(out.join("trials")).map_err(|e| Failure::input(format!("{}: {e}", out.display())))?;
+    sweep.claim_folder(&out, kernel).map_err(Failure::Input)?;
     Ok((sweep, out))
 }
 
@@ -61,7 +67,12 @@ fn sweep_kernel(name: Option<&str>) -> Result<Kernel, Failure> {
 fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     let mut plan = super::EvaluationPlan::from_args(&args.evaluation)?;
     plan.kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
-    let (sweep, out) = load_checked(file, args.out.as_deref(), &|domains| plan.check(domains, "rover.domain", false))?;
+    let (sweep, out) = load_checked(
+        file,
+        args.out.as_deref(),
+        &|domains| plan.check(domains, "rover.domain", false),
+        Some(plan.kernel),
+    )?;
     let missing = sweep.missing(&out);
     let log = Log::new(missing.len(), &sweep.file.name);
     log.line(&format!(
@@ -118,9 +129,10 @@ fn run_trials(
     kernel: Option<&str>,
 ) -> Result<(), Failure> {
     let kernel = sweep_kernel(kernel)?;
-    let (sweep, out) = load_checked(file, out, &|domains| {
+    let check = |domains: &[&stepstone_shared::Domain]| {
         domains.iter().try_for_each(|d| super::check_domain(d, "rover.domain", kernel, 1, false))
-    })?;
+    };
+    let (sweep, out) = load_checked(file, out, &check, Some(kernel))?;
     let stop = AtomicBool::new(false);
     let backend = InProcess { parallel_teams: false, kernel };
     for i in index..(index + count).min(sweep.trials.len()) {
@@ -165,7 +177,8 @@ fn chunk_of(out: &Path) -> usize {
 }
 
 fn slurm(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
-    let (sweep, out) = load(file, args.out.as_deref())?;
+    let kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
+    let (sweep, out) = load_checked(file, args.out.as_deref(), &|_| Ok(()), Some(kernel))?;
     if args.chunk == 0 || args.max_running == 0 {
         return Err(Failure::input("--chunk and --max-running must be at least 1"));
     }
@@ -176,7 +189,6 @@ fn slurm(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     let dir = out_abs.join("slurm");
     std::fs::create_dir_all(dir.join("logs")).map_err(|e| Failure::input(format!("{}: {e}", dir.display())))?;
     let script = dir.join("sweep.sbatch");
-    let kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
     let text = slurm_script(&file_abs, &out_abs, &exe, &sweep.file.name, tasks, args.chunk, args.max_running, kernel);
     results::write_atomic(&script, text.as_bytes()).map_err(|e| Failure::runtime(e.to_string()))?;
     results::write_atomic(&dir.join("chunk"), args.chunk.to_string().as_bytes())
