@@ -334,6 +334,18 @@ impl Sweep {
         out.join("sweep.json")
     }
 
+    /// The record of the sweep in the folder `out`, if it has one.
+    pub fn read_manifest(out: &Path) -> Result<Option<Manifest>, String> {
+        let path = Sweep::manifest_path(out);
+        match std::fs::read_to_string(&path) {
+            Ok(text) => serde_json::from_str(&text)
+                .map(Some)
+                .map_err(|e| format!("{}: not a sweep's record: {e}", path.display())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(format!("{}: {e}", path.display())),
+        }
+    }
+
     fn manifest(&self, kernel: Kernel) -> Manifest {
         Manifest {
             name: self.file.name.clone(),
@@ -351,9 +363,9 @@ impl Sweep {
     /// kernel, or both exact), and a folder with no record yet gets this sweep's.
     pub fn claim_folder(&self, out: &Path, kernel: Option<Kernel>) -> Result<(), String> {
         let path = Sweep::manifest_path(out);
-        let text = match std::fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+        let recorded = match Sweep::read_manifest(out)? {
+            Some(recorded) => recorded,
+            None => {
                 let Some(kernel) = kernel else { return Ok(()) };
                 let text = serde_json::to_string_pretty(&self.manifest(kernel)).map_err(|e| e.to_string())?;
                 // A name of this process's own: array tasks may write the record at once (the
@@ -363,10 +375,7 @@ impl Sweep {
                     .and_then(|()| std::fs::rename(&tmp, &path))
                     .map_err(|e| format!("{}: {e}", path.display()));
             }
-            Err(e) => return Err(format!("{}: {e}", path.display())),
         };
-        let recorded: Manifest =
-            serde_json::from_str(&text).map_err(|e| format!("{}: not a sweep's record: {e}", path.display()))?;
         let another = |what: String| {
             format!(
                 "{} holds the trials of another sweep ({what}); give this one another --out, or remove the folder \

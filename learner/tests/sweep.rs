@@ -229,6 +229,8 @@ fn a_changed_sweep_is_refused_in_the_folder_of_the_old_one() {
     ok(&["sweep", f, "--out", o, "--in-process", "--workers", "2"]);
     ok(&["sweep", f, "--out", o, "--in-process", "--workers", "2", "--kernel", "scalar"]);
     ok(&["sweep", "aggregate", f, "--out", o, "--no-plots"]);
+    let readme = std::fs::read_to_string(out.join("r-seed4-coupling2").join("README.md")).unwrap();
+    assert!(readme.contains("kernel portable (exact: the same bits on every machine), as the sweep's folder records"));
     if stepstone_evaluator::Kernel::Avx2.available() {
         let run = stepstone(&["sweep", f, "--out", o, "--in-process", "--kernel", "avx2"]);
         let err = String::from_utf8_lossy(&run.stderr);

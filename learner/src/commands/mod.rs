@@ -10,6 +10,13 @@ use stepstone_evaluator::Kernel;
 
 use crate::failure::Failure;
 
+/// The kernel as a results folder's README names it: its name and what its bits promise.
+pub fn kernel_description(kernel: Kernel) -> String {
+    let promise =
+        if kernel.exact() { "exact: the same bits on every machine" } else { "fast: deterministic on one CPU model" };
+    format!("{} ({promise})", kernel.name())
+}
+
 /// The `--kernel` argument: a kernel this CPU runs, or the fastest one.
 pub fn kernel_arg(name: Option<&str>) -> Result<Kernel, Failure> {
     let Some(name) = name else { return Ok(Kernel::best()) };

@@ -53,16 +53,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         log.progress(done, planned, unit)
     })?;
     log.finish();
-    let kernel = format!(
-        "{} ({})",
-        plan.kernel.name(),
-        if plan.kernel.exact() {
-            "exact: the same bits on every machine"
-        } else {
-            "fast: deterministic on this CPU model"
-        }
-    );
-    let provenance = Provenance::collect(backend.name(), kernel, trial_threads);
+    let provenance = Provenance::collect(backend.name(), super::kernel_description(plan.kernel), trial_threads);
     write_results(&dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
     log.line(&format!(
         "{}: {} of {} trials in {:.1} s -> {}",

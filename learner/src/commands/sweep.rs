@@ -217,7 +217,13 @@ fn slurm(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
 
 fn aggregate(file: &Path, out: Option<&Path>, draw: bool) -> Result<(), Failure> {
     let (sweep, out) = load(file, out)?;
-    let provenance = Provenance::collect("trial files of a sweep".into(), "recorded per trial".into(), 0);
+    // Every trial ran with the recorded kernel's bits (`Sweep::claim_folder`).
+    let recorded = Sweep::read_manifest(&out).map_err(Failure::Input)?;
+    let kernel = match recorded.as_ref().and_then(|m| Kernel::from_name(&m.kernel)) {
+        Some(kernel) => format!("{}, as the sweep's folder records", super::kernel_description(kernel)),
+        None => "unknown (the sweep's folder has no record of it)".to_string(),
+    };
+    let provenance = Provenance::collect("trial files of a sweep".into(), kernel, 0);
     let mut lines = Vec::new();
     for (c, cell) in sweep.cells.iter().enumerate() {
         let outcome = sweep.outcome(&out, c).map_err(|e| Failure::runtime(format!("{e:#}")))?;
