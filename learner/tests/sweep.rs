@@ -231,6 +231,14 @@ fn a_changed_sweep_is_refused_in_the_folder_of_the_old_one() {
     ok(&["sweep", "aggregate", f, "--out", o, "--no-plots"]);
     let readme = std::fs::read_to_string(out.join("r-seed4-coupling2").join("README.md")).unwrap();
     assert!(readme.contains("kernel portable (exact: the same bits on every machine), as the sweep's folder records"));
+    // A damaged record is named, not taken for none.
+    let record = std::fs::read(out.join("sweep.json")).unwrap();
+    std::fs::write(out.join("sweep.json"), &record[..record.len() / 2]).unwrap();
+    let run = stepstone(&["sweep", "status", f, "--out", o]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(2), "{err}");
+    assert!(err.contains("sweep.json: not a sweep's record"), "{err}");
+    std::fs::write(out.join("sweep.json"), &record).unwrap();
     if stepstone_evaluator::Kernel::Avx2.available() {
         let run = stepstone(&["sweep", f, "--out", o, "--in-process", "--kernel", "avx2"]);
         let err = String::from_utf8_lossy(&run.stderr);

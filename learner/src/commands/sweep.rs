@@ -177,11 +177,11 @@ fn chunk_of(out: &Path) -> usize {
 }
 
 fn slurm(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
-    let kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
-    let (sweep, out) = load_checked(file, args.out.as_deref(), &|_| Ok(()), Some(kernel))?;
     if args.chunk == 0 || args.max_running == 0 {
         return Err(Failure::input("--chunk and --max-running must be at least 1"));
     }
+    let kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
+    let (sweep, out) = load_checked(file, args.out.as_deref(), &|_| Ok(()), Some(kernel))?;
     let abs = |p: &Path| std::fs::canonicalize(p).map_err(|e| Failure::input(format!("{}: {e}", p.display())));
     let (file_abs, out_abs) = (abs(file)?, abs(&out)?);
     let exe = std::env::current_exe().map_err(|e| Failure::runtime(e.to_string()))?;
