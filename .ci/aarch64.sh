@@ -48,8 +48,9 @@ failed=0
 compare() { # name, then `stepstone run` arguments
   local name=$1
   shift
-  "$native" run "$@" --trials 1 --kernel portable --no-plots --out "$work/$name-x86_64" 2> /dev/null
-  STEPSTONE_EVALUATOR="$work/evaluator" qemu-aarch64 -L "$sysroot" "$arm/stepstone" \
+  # Bounded: a hang (say, emulated processes that never meet) fails the check, not CI's clock.
+  timeout 300 "$native" run "$@" --trials 1 --kernel portable --no-plots --out "$work/$name-x86_64" 2> /dev/null
+  STEPSTONE_EVALUATOR="$work/evaluator" timeout 600 qemu-aarch64 -L "$sysroot" "$arm/stepstone" \
     run "$@" --trials 1 --kernel portable --no-plots --out "$work/$name-aarch64" 2> /dev/null
   local files=0
   for file in "$work/$name-x86_64"/*.csv "$work/$name-x86_64"/*.json; do
