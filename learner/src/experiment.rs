@@ -200,13 +200,11 @@ impl ExperimentFile {
         if self.rewards.is_empty() {
             return Err(ConfigError::new("rewards", "name at least one of G, D, Dpp"));
         }
+        repeated("rewards", &self.rewards)?;
         let mut rewards = Vec::new();
         for name in &self.rewards {
             let kind = RewardKind::from_name(name)
                 .ok_or_else(|| ConfigError::new("rewards", format!("unknown reward `{name}` (G, D, Dpp)")))?;
-            if rewards.contains(&kind) {
-                return Err(ConfigError::new("rewards", format!("`{name}` is listed twice")));
-            }
             rewards.push(kind);
         }
         let values: Vec<Option<u32>> = match &self.sweep {
@@ -214,7 +212,11 @@ impl ExperimentFile {
             Some(s) if s.coupling.is_empty() => {
                 return Err(ConfigError::new("sweep.coupling", "needs at least one value"));
             }
-            Some(s) => s.coupling.iter().map(|&c| Some(c)).collect(),
+            // A value twice would run its trials twice and report them as two settings.
+            Some(s) => {
+                repeated("sweep.coupling", &s.coupling)?;
+                s.coupling.iter().map(|&c| Some(c)).collect()
+            }
         };
         let mut variants = Vec::new();
         for value in values {
@@ -345,6 +347,17 @@ fn check_stateless(p: &StatelessParams) -> Result<(), ConfigError> {
     }
     if !(p.alpha > 0.0 && p.alpha <= 1.0) {
         return bad("alpha", "must be within (0, 1]");
+    }
+    Ok(())
+}
+
+/// An error naming `field` if a value of `values` is listed twice (a reward, a swept coupling,
+/// a sweep's seed or grid value).
+pub(crate) fn repeated<T: PartialEq + std::fmt::Display>(field: &str, values: &[T]) -> Result<(), ConfigError> {
+    for (i, value) in values.iter().enumerate() {
+        if values[..i].contains(value) {
+            return Err(ConfigError::new(field, format!("`{value}` is listed twice")));
+        }
     }
     Ok(())
 }

@@ -10,7 +10,7 @@ use stepstone_evaluator::Kernel;
 use stepstone_shared::ConfigError;
 
 use crate::eval::Backend;
-use crate::experiment::{Experiment, Overrides};
+use crate::experiment::{Experiment, Overrides, repeated};
 use crate::runner::{self, Point, RunOutcome, TrialRecord, Unit};
 
 /// A sweep file as written. Unknown keys are an error.
@@ -413,16 +413,6 @@ impl Sweep {
         }
         Ok(())
     }
-}
-
-/// An error naming `field` if a value of `values` is listed twice.
-fn repeated<T: PartialEq + std::fmt::Display>(field: &str, values: &[T]) -> Result<(), ConfigError> {
-    for (i, value) in values.iter().enumerate() {
-        if values[..i].contains(value) {
-            return Err(ConfigError::new(field, format!("`{value}` is listed twice")));
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]

@@ -150,6 +150,12 @@ fn bad_experiments_fail_with_exit_2_before_any_work() {
             "rover.domain.observation_radius",
         ),
         ("name = \"b\"\nrewards = [\"G\"]\n[rover.domain\ncoupling = 3", "experiment"),
+        // A value twice: its trials would run twice and be reported as two settings.
+        ("name = \"b\"\nrewards = [\"G\", \"G\"]\n[rover.domain]\ncoupling = 3", "rewards: `G` is listed twice"),
+        (
+            "name = \"b\"\nrewards = [\"G\"]\n[rover.domain]\ncoupling = 3\n[sweep]\ncoupling = [2, 3, 2]",
+            "sweep.coupling: `2` is listed twice",
+        ),
         // Too much to hold, to send or to allocate: checked before the folder is made.
         ("name = \"b\"\nrewards = [\"G\"]\ntrials = 2000000\n[rover.domain]\ncoupling = 3", "trials"),
         ("name = \"b\"\nrewards = [\"G\"]\n[rover.domain]\ncoupling = 3\nhidden = 4096", "in-process"),
