@@ -35,7 +35,7 @@ ERRORS = {
     4: "a weight is NaN or infinite",
     5: "unknown world",
     6: "unknown reward kind",
-    7: "the request does not fit the server's domain (rovers or weights per policy)",
+    7: "the request does not fit the server's domain (rovers or weights per policy) or has too many teams",
     0: "the server failed to evaluate the request",
 }
 
@@ -239,10 +239,10 @@ class Client:
                         raise StepstoneError(f"protocol version mismatch: server {h.version}, client {VERSION}")
                     if h.status != 0:
                         message = f"request rejected: {ERRORS.get(h.status, 'error ' + str(h.status))}"
-                        if h.status == 7:
+                        if h.status == 7 and (agents, per_agent) != (self.agents, self.weights_per_agent):
                             message += (
                                 f": sent {teams} x {agents} x {per_agent}, the server takes teams x"
-                                f" {self.agents} x {self.weights_per_agent} (at most 100000 teams)"
+                                f" {self.agents} x {self.weights_per_agent}"
                             )
                         raise RequestRejected(h.status, message)
                     count = h.team_count * h.agents_per_team
