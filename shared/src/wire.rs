@@ -117,7 +117,7 @@ pub enum WireError {
     UnknownWorld = 5,
     #[error("unknown reward kind")]
     BadKind = 6,
-    #[error("the batch does not fit the world's domain (rovers or weights per policy)")]
+    #[error("the batch does not fit the world's domain (rovers or weights per policy) or has too many teams")]
     WrongShape = 7,
     #[error("unknown error")]
     Unknown = 0,
