@@ -346,16 +346,11 @@ impl Sweep {
         }
     }
 
-    fn manifest(&self, kernel: Kernel) -> Manifest {
-        Manifest {
-            name: self.file.name.clone(),
-            kernel: kernel.name().to_string(),
-            cells: self
-                .cells
-                .iter()
-                .map(|c| ManifestCell { name: c.name.clone(), config: crate::results::config_toml(&c.experiment) })
-                .collect(),
-        }
+    fn manifest_cells(&self) -> Vec<ManifestCell> {
+        self.cells
+            .iter()
+            .map(|c| ManifestCell { name: c.name.clone(), config: crate::results::config_toml(&c.experiment) })
+            .collect()
     }
 
     /// Checks that the folder `out` holds this sweep's trials (or none yet). With `kernel`
@@ -367,7 +362,12 @@ impl Sweep {
             Some(recorded) => recorded,
             None => {
                 let Some(kernel) = kernel else { return Ok(()) };
-                let text = serde_json::to_string_pretty(&self.manifest(kernel)).map_err(|e| e.to_string())?;
+                let manifest = Manifest {
+                    name: self.file.name.clone(),
+                    kernel: kernel.name().to_string(),
+                    cells: self.manifest_cells(),
+                };
+                let text = serde_json::to_string_pretty(&manifest).map_err(|e| e.to_string())?;
                 // A name of this process's own: array tasks may write the record at once (the
                 // same text), and each rename is of a whole file.
                 let tmp = out.join(format!("sweep.json.{}.tmp", std::process::id()));
@@ -383,8 +383,8 @@ impl Sweep {
                 out.display()
             )
         };
-        let mine = self.manifest(kernel.unwrap_or(Kernel::Portable));
-        for (k, (a, b)) in recorded.cells.iter().zip(&mine.cells).enumerate() {
+        let mine = self.manifest_cells();
+        for (k, (a, b)) in recorded.cells.iter().zip(&mine).enumerate() {
             if a.name != b.name {
                 return Err(another(format!("its cell {k} is `{}`, this sweep's `{}`", a.name, b.name)));
             }
@@ -392,8 +392,8 @@ impl Sweep {
                 return Err(another(format!("cell `{}` differs: generations, trials or a parameter changed", a.name)));
             }
         }
-        if recorded.cells.len() != mine.cells.len() {
-            return Err(another(format!("{} cells, this sweep {}", recorded.cells.len(), mine.cells.len())));
+        if recorded.cells.len() != mine.len() {
+            return Err(another(format!("{} cells, this sweep {}", recorded.cells.len(), mine.len())));
         }
         if let Some(kernel) = kernel {
             let same_bits = match Kernel::from_name(&recorded.kernel) {
