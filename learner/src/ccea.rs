@@ -1,7 +1,7 @@
 //! Cooperative coevolution for the continuous rover domain (SPEC section 5, Algorithm 2).
 //!
-//! Only the parents are stored. Each generation the pools are shuffled into `2k` teams and
-//! the teams are written, parents copied and children mutated on the spot, straight into
+//! The parents are stored, and a generation's children once written. Each generation the
+//! pools are shuffled into `2k` teams and the teams are written, parents copied and children mutated on the spot, straight into
 //! the memory evaluation reads (a loaned shared-memory sample with evaluator processes): no
 //! staging copy. Each child has its own random stream, so it can be written again, the
 //! same, for the champion team, for the next parents, or for a batch that must be resent.
@@ -62,12 +62,16 @@ pub struct GenerationStats {
     pub mean_c: Option<f64>,
 }
 
-/// The parents of every pool. Each child has its own random stream (generation, pool, child),
+/// The members of every pool. Each child has its own random stream (generation, pool, child),
 /// so it is the same wherever it is written: straight into the batch being evaluated, the
-/// champion team, the next parents. Children written into the batch are also kept (a copy,
-/// `children`) until the generation ends, so the champion and the next parents take them
-/// from there instead of drawing the mutation again (it is the learner's largest cost; the
-/// batch's are drawn together, see [`crate::mutation::mutate_all`]).
+/// champion team, the next parents. Children written into the batch are also kept (a copy in
+/// the pool's store) until the generation ends, so the champion and the next parents take
+/// them from there instead of drawing the mutation again (it is the learner's largest cost;
+/// the batch's are drawn together, see [`crate::mutation::mutate_all`]).
+///
+/// A pool's store has `2k` slots: its `k` parents' and the `k` its children are kept in.
+/// Members name their slots (`slots`), so the next parents are the survivors' slots, not
+/// copies of them, and the next children take the slots left over.
 #[derive(Clone, Debug)]
 pub struct Population {
     pub n_pools: usize,
@@ -75,16 +79,18 @@ pub struct Population {
     /// Parents per pool, `k`; a pool holds `2k` members in a generation (parents `0..k`,
     /// member `k + c` is parent `c`'s child).
     pub parents: usize,
-    /// `k x n_pools x n_weights`: parent `m` of pool `j` at `(m * n_pools + j) * n_weights`.
-    pub weights: Vec<f32>,
     /// Mutation probability and standard deviation.
     pub rate: f64,
     pub sigma: f64,
     seed: u64,
-    /// `k x n_pools x n_weights`: child `c` of pool `j` of generation `children_of` at
-    /// `(c * n_pools + j) * n_weights`, where `kept` says it was written. `None` when the
-    /// parents changed since (`advance`): no child kept is theirs.
-    children: Vec<f32>,
+    /// `2k x n_pools x n_weights`: slot `s` of pool `j` at `(s * n_pools + j) * n_weights`.
+    store: Vec<f32>,
+    /// `n_pools x 2k`: the slot of member `m` of pool `j` at `j * 2k + m`; a pool's `2k`
+    /// slots, each once.
+    slots: Vec<usize>,
+    /// `n_pools x k`: whether child `c` of pool `j` of generation `children_of` is in its
+    /// slot (`j * k + c`). `children_of` is `None` when the parents changed since
+    /// (`advance`): no child kept is theirs.
     kept: Vec<bool>,
     children_of: Option<u32>,
 }
@@ -93,11 +99,11 @@ impl Population {
     /// `k` random `N(0, 1)` policies per pool, from the trial's init stream.
     pub fn random(seed: u64, n_pools: usize, n_weights: usize, parents: usize, rate: f64, sigma: f64) -> Population {
         let mut rng = stream_rng(seed, Stream::Init, 0);
-        let mut weights = vec![0.0f32; parents * n_pools * n_weights];
+        let mut store = vec![0.0f32; 2 * parents * n_pools * n_weights];
         for j in 0..n_pools {
             for m in 0..parents {
                 let at = (m * n_pools + j) * n_weights;
-                for w in &mut weights[at..at + n_weights] {
+                for w in &mut store[at..at + n_weights] {
                     *w = rng.sample::<f32, _>(StandardNormal);
                 }
             }
@@ -106,20 +112,30 @@ impl Population {
             n_pools,
             n_weights,
             parents,
-            children: vec![0.0; weights.len()],
-            kept: vec![false; parents * n_pools],
-            children_of: None,
-            weights,
             rate,
             sigma,
             seed,
+            store,
+            slots: (0..n_pools).flat_map(|_| 0..2 * parents).collect(),
+            kept: vec![false; parents * n_pools],
+            children_of: None,
         }
+    }
+
+    /// Where slot `slot` of pool `j` is in `store`.
+    fn place(&self, slot: usize, j: usize) -> std::ops::Range<usize> {
+        let at = (slot * self.n_pools + j) * self.n_weights;
+        at..at + self.n_weights
+    }
+
+    /// The slot of member `member` of pool `j`.
+    fn slot(&self, j: usize, member: usize) -> usize {
+        self.slots[j * 2 * self.parents + member]
     }
 
     /// Parent `m` of pool `j`.
     pub fn parent(&self, m: usize, j: usize) -> &[f32] {
-        let at = (m * self.n_pools + j) * self.n_weights;
-        &self.weights[at..at + self.n_weights]
+        &self.store[self.place(self.slot(j, m), j)]
     }
 
     /// Writes member `member` (`0..2k`) of pool `j` in generation `generation` into `dst`:
@@ -149,23 +165,26 @@ impl Population {
     /// once in `generation` is copied from where it was kept, else drawn and kept.
     pub fn write_member_kept(&mut self, generation: u32, j: usize, member: usize, dst: &mut [f32]) {
         let k = self.parents;
-        if member < k {
-            dst.copy_from_slice(self.parent(member, j));
-            return;
+        if member >= k {
+            self.keep_generation(generation);
+            if !self.kept[j * k + member - k] {
+                self.write_member(generation, j, member, dst);
+                self.keep(j, member - k, dst);
+                return;
+            }
         }
-        self.keep_generation(generation);
-        let slot = (member - k) * self.n_pools + j;
-        let at = slot * self.n_weights..(slot + 1) * self.n_weights;
-        if self.kept[slot] {
-            dst.copy_from_slice(&self.children[at]);
-        } else {
-            self.write_member(generation, j, member, dst);
-            self.children[at].copy_from_slice(dst);
-            self.kept[slot] = true;
-        }
+        dst.copy_from_slice(&self.store[self.place(self.slot(j, member), j)]);
     }
 
-    /// Makes `children` hold `generation`'s children (none kept yet when it held others).
+    /// Keeps `weights` as child `c` of pool `j` of the generation `children` holds.
+    fn keep(&mut self, j: usize, c: usize, weights: &[f32]) {
+        let at = self.place(self.slot(j, self.parents + c), j);
+        self.store[at].copy_from_slice(weights);
+        self.kept[j * self.parents + c] = true;
+    }
+
+    /// Makes the children's slots hold `generation`'s children (none kept yet when they held
+    /// others).
     fn keep_generation(&mut self, generation: u32) {
         if self.children_of != Some(generation) {
             self.kept.fill(false);
@@ -191,17 +210,17 @@ impl Population {
     pub fn write_teams(&mut self, generation: u32, order: &[Vec<usize>], first: usize, dst: &mut [f32]) {
         let (n, nw, k) = (self.n_pools, self.n_weights, self.parents);
         self.keep_generation(generation);
-        // Each child drawn here: where it is written, its stream, its slot in `children`.
+        // Each child drawn here: where it is written, its stream, its pool and parent.
         let mut fresh: Vec<(&mut [f32], u64)> = Vec::new();
-        let mut slots = Vec::new();
+        let mut owners = Vec::new();
         for (t, team) in dst.chunks_exact_mut(n * nw).enumerate() {
             for (j, place) in team.chunks_exact_mut(nw).enumerate() {
                 let member = order[j][first + t];
                 match member.checked_sub(k) {
-                    Some(parent) if !self.kept[parent * n + j] => {
+                    Some(parent) if !self.kept[j * k + parent] => {
                         place.copy_from_slice(self.parent(parent, j));
                         fresh.push((place, self.child_stream(generation, j, parent)));
-                        slots.push(parent * n + j);
+                        owners.push((j, parent));
                     }
                     // A parent, or a child kept already.
                     _ => self.write_member_kept(generation, j, member, place),
@@ -209,23 +228,39 @@ impl Population {
             }
         }
         crate::mutation::mutate_all(&self.mutation(), &mut fresh);
-        for ((weights, _), slot) in fresh.iter().zip(slots) {
-            self.children[slot * nw..(slot + 1) * nw].copy_from_slice(weights);
-            self.kept[slot] = true;
+        for ((weights, _), (j, c)) in fresh.iter().zip(owners) {
+            self.keep(j, c, weights);
         }
     }
 
-    /// Makes the selected members (per pool, `k` of them, in order) the next parents.
+    /// Makes the selected members (per pool, `k` distinct members, in order) the next
+    /// parents: their slots become the parents', the pool's other slots the next children's.
     pub fn advance(&mut self, generation: u32, survivors: &[Vec<usize>]) {
-        let (n, nw) = (self.n_pools, self.n_weights);
-        let mut next = vec![0.0f32; self.weights.len()];
+        let (n, k) = (self.n_pools, self.parents);
+        assert_eq!(survivors.len(), n, "survivors of every pool");
+        self.keep_generation(generation);
+        let mut next = vec![usize::MAX; 2 * k];
+        let mut taken = vec![false; 2 * k];
         for (j, chosen) in survivors.iter().enumerate() {
+            assert_eq!(chosen.len(), k, "k survivors in pool {j}");
             for (m, &member) in chosen.iter().enumerate() {
-                let at = (m * n + j) * nw;
-                self.write_member_kept(generation, j, member, &mut next[at..at + nw]);
+                // A child no batch wrote is drawn into its slot now.
+                if member >= k && !self.kept[j * k + member - k] {
+                    let mut child = vec![0.0; self.n_weights];
+                    self.write_member(generation, j, member, &mut child);
+                    self.keep(j, member - k, &child);
+                }
+                let slot = self.slot(j, member);
+                assert!(!taken[slot], "member {member} of pool {j} survives twice");
+                (next[m], taken[slot]) = (slot, true);
             }
+            let mut free = (0..2 * k).filter(|&s| !taken[s]);
+            for child in &mut next[k..] {
+                *child = free.next().expect("k slots left over");
+            }
+            self.slots[j * 2 * k..(j + 1) * 2 * k].copy_from_slice(&next);
+            taken.fill(false);
         }
-        self.weights = next;
         // The kept children are the old parents' children.
         self.children_of = None;
     }

@@ -3,7 +3,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use rand::SeedableRng;
+use rand::{RngExt, SeedableRng};
 use stepstone::ccea::{CceaParams, FailurePlan, Population, Trial, failing_rovers, select};
 use stepstone::eval::Session;
 use stepstone_evaluator::{Trajectory, World};
@@ -164,6 +164,48 @@ fn kept_children_are_the_drawn_ones_and_end_with_their_generation() {
     pop.write_member_kept(1, 1, k + 2, &mut w);
     assert_eq!(bits(&w), drawn(&pop, 1, 1, k + 2));
     assert_ne!(bits(&w), drawn(&pure, 1, 1, k + 2));
+}
+
+#[test]
+fn parents_are_the_survivors_generation_after_generation() {
+    // The next parents take the survivors' slots and the next children the slots left over:
+    // over generations, each parent is still the member that survived, written or not.
+    let (n, nw, k) = (3, 24, 4);
+    let mut pop = Population::random(9, n, nw, k, 0.5, 1.0);
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(4);
+    for g in 0..8u32 {
+        let mut order = Vec::new();
+        pop.form_teams(g, &mut order);
+        // Even generations write their teams (children drawn together and kept), odd ones
+        // write nothing, so survivors that are children are drawn in `advance`.
+        if g % 2 == 0 {
+            let mut batch = vec![0.0; 2 * k * n * nw];
+            pop.write_teams(g, &order, 0, &mut batch);
+        }
+        let survivors: Vec<Vec<usize>> = (0..n)
+            .map(|_| select(&(0..2 * k).map(|_| rng.random::<f32>()).collect::<Vec<_>>(), k, 0.5, &mut rng))
+            .collect();
+        let expected: Vec<Vec<Vec<u32>>> = survivors
+            .iter()
+            .enumerate()
+            .map(|(j, chosen)| {
+                chosen
+                    .iter()
+                    .map(|&member| {
+                        let mut w = vec![0.0; nw];
+                        pop.write_member(g, j, member, &mut w);
+                        bits(&w)
+                    })
+                    .collect()
+            })
+            .collect();
+        pop.advance(g, &survivors);
+        for (j, parents) in expected.iter().enumerate() {
+            for (m, parent) in parents.iter().enumerate() {
+                assert_eq!(&bits(pop.parent(m, j)), parent, "generation {g}: parent {m} of pool {j}");
+            }
+        }
+    }
 }
 
 #[test]
