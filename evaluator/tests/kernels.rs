@@ -110,6 +110,18 @@ fn every_kernel_gives_the_same_rewards_for_any_batch_split() {
                 e.evaluate(&Batch { weights: wc, failed: &failed, kind: RewardKind::Dpp }, oc).unwrap();
             }
             assert_eq!(bits(&split), bits(&expected), "setting {s}, kernel {} split", kernel.name());
+            // A team's G is the same whatever reward its batch asks for, and alone (the learner
+            // measures its champion team inside the next generation's batch).
+            let g = |o: &[AgentOutcome]| o.iter().map(|a| a.g.to_bits()).collect::<Vec<_>>();
+            for kind in [RewardKind::G, RewardKind::D] {
+                let mut other = vec![AgentOutcome::default(); teams * d.n_rovers()];
+                e.evaluate(&Batch { weights: &w, failed: &failed, kind }, &mut other).unwrap();
+                assert_eq!(g(&other), g(&expected), "setting {s}, kernel {}, {kind:?}", kernel.name());
+            }
+            let mut alone = vec![AgentOutcome::default(); d.n_rovers()];
+            e.evaluate(&Batch { weights: &w[(teams - 1) * team..], failed: &failed, kind: RewardKind::G }, &mut alone)
+                .unwrap();
+            assert_eq!(g(&alone), g(&expected[(teams - 1) * d.n_rovers()..]), "setting {s}, kernel {}", kernel.name());
         }
     }
 }

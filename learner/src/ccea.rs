@@ -54,9 +54,10 @@ pub struct GenerationStats {
     /// Running sum of G evaluations the implementation really computed.
     pub g_computed: u64,
     /// G of the team of each pool's fittest policy, where the generation was measured
-    /// (`Trial::step(true)`; the runner measures the generations it records). That team is
-    /// one more evaluation, a whole lane group's rollout for one team (a generation's batch is
-    /// two): measured every generation, `stepstone run fig5.3` took about 1.35 times as long.
+    /// (`Trial::step(true)`; the runner measures the generations it records). That team rides
+    /// in the next generation's batch (see [`Trial::step`]); evaluated alone it costs a whole
+    /// lane group's rollout for one team (a generation's batch is two): measured alone every
+    /// generation, `stepstone run fig5.3` took about 1.35 times as long.
     pub performance: Option<f64>,
     /// Mean `c_i` over every agent evaluation of the generation (D++ only).
     pub mean_c: Option<f64>,
@@ -326,6 +327,9 @@ pub struct Trial<'a> {
     failed_plan: Vec<bool>,
     failed: Vec<bool>,
     generation: u32,
+    /// The generation whose batch `outcomes` holds already (evaluated with the champion of
+    /// the one before).
+    evaluated: Option<u32>,
 }
 
 impl<'a> Trial<'a> {
@@ -347,7 +351,7 @@ impl<'a> Trial<'a> {
             population: Population::random(seed, n, domain.n_weights(), k, params.mutation_rate, params.mutation_sigma),
             session,
             n_rovers: n,
-            outcomes: vec![AgentOutcome::default(); 2 * k * n],
+            outcomes: vec![AgentOutcome::default(); (2 * k + 1) * n],
             order: Vec::new(),
             fitness: vec![vec![0.0; 2 * k]; n],
             champion: vec![0.0; n * domain.n_weights()],
@@ -357,12 +361,20 @@ impl<'a> Trial<'a> {
             failed_plan: failures.map_or_else(|| vec![false; n], |plan| failing_rovers(seed, n, plan.fraction)),
             failed: vec![false; n],
             generation: 0,
+            evaluated: None,
         }
     }
 
     /// Runs one generation: form teams of parents and offspring (written straight into the
     /// evaluation's memory), evaluate, measure the champion team if `measure` (see
     /// [`GenerationStats::performance`]), select the next parents.
+    ///
+    /// A measured champion rides in the next generation's batch, as one team more (a batch of
+    /// `2k` teams leaves lanes idle in its last lane group: the standard 30 teams fill 30 of
+    /// 32), so that batch is evaluated here, at the end of this step, and the next step starts
+    /// from its outcomes. Evaluation is a pure function of each team, so the numbers are those
+    /// of evaluating each alone. The champion is evaluated alone after the last generation
+    /// and where the failures start with the next one (its batch has another failure mask).
     pub fn step(&mut self, measure: bool) -> anyhow::Result<GenerationStats> {
         let g = self.generation;
         if let Some(plan) = self.failures
@@ -370,16 +382,14 @@ impl<'a> Trial<'a> {
         {
             self.failed.copy_from_slice(&self.failed_plan);
         }
-        let k = self.population.parents;
-        self.population.form_teams(g, &mut self.order);
-        {
-            let (population, order) = (&mut self.population, &self.order);
-            let mut fill = |first: usize, dst: &mut [f32]| population.write_teams(g, order, first, dst);
-            self.session.evaluate_with(2 * k, &mut fill, &self.failed, self.kind, &mut self.outcomes)?;
+        let (k, n) = (self.population.parents, self.n_rovers);
+        if self.evaluated != Some(g) {
+            self.population.form_teams(g, &mut self.order);
+            self.evaluate_batch(g, false)?;
         }
-        let n = self.n_rovers;
+        let outcomes = &self.outcomes[..2 * k * n];
         let mut c_sum = 0u64;
-        for (m, team) in self.outcomes.chunks_exact(n).enumerate() {
+        for (m, team) in outcomes.chunks_exact(n).enumerate() {
             for (j, outcome) in team.iter().enumerate() {
                 self.fitness[j][self.order[j][m]] = outcome.reward(self.kind);
                 self.calls_to_g += outcome.g_calls as u64;
@@ -387,33 +397,74 @@ impl<'a> Trial<'a> {
                 c_sum += outcome.c as u64;
             }
         }
-        let performance = if measure { Some(self.measure_champion(g)?) } else { None };
+        let mean_c = (self.kind == RewardKind::Dpp).then(|| c_sum as f64 / outcomes.len() as f64);
+        if measure {
+            self.write_champion(g);
+        }
         let mut rng = stream_rng(self.seed, Stream::Selection, g as u64);
         let survivors: Vec<Vec<usize>> =
             self.fitness.iter().map(|f| select(f, k, self.params.epsilon, &mut rng)).collect();
         self.population.advance(g, &survivors);
         self.generation += 1;
+        let performance = if !measure {
+            None
+        } else if g + 1 < self.params.generations && self.same_failures_next() {
+            self.population.form_teams(g + 1, &mut self.order);
+            self.evaluate_batch(g + 1, true)?;
+            self.evaluated = Some(g + 1);
+            Some(self.outcomes[2 * k * n].g as f64)
+        } else {
+            self.session.evaluate(&self.champion, &self.failed, RewardKind::G, &mut self.champion_out)?;
+            Some(self.champion_out[0].g as f64)
+        };
         Ok(GenerationStats {
             generation: g,
             calls_to_g: self.calls_to_g,
             g_computed: self.g_computed,
             performance,
-            mean_c: (self.kind == RewardKind::Dpp).then(|| c_sum as f64 / self.outcomes.len() as f64),
+            mean_c,
         })
     }
 
-    /// Builds the champion team of generation `g` (each pool's fittest member of this
-    /// generation) and returns its G. Not counted in the calls to G: it measures the learner,
-    /// it is not part of its learning.
-    fn measure_champion(&mut self, g: u32) -> anyhow::Result<f64> {
+    /// Evaluates generation `g`'s batch (its teams in `order`) into `outcomes`, with the
+    /// champion team as one team more if `champion`.
+    fn evaluate_batch(&mut self, g: u32, champion: bool) -> anyhow::Result<()> {
+        let (k, n) = (self.population.parents, self.n_rovers);
+        let teams = 2 * k + champion as usize;
+        let (population, order, champion_team) = (&mut self.population, &self.order, &self.champion);
+        let team_len = champion_team.len();
+        let mut fill = |first: usize, dst: &mut [f32]| {
+            // `dst` holds teams `first..`: the population's, then the champion's.
+            let ours = (2 * k).saturating_sub(first).min(dst.len() / team_len) * team_len;
+            let (teams, rest) = dst.split_at_mut(ours);
+            if !teams.is_empty() {
+                population.write_teams(g, order, first, teams);
+            }
+            if !rest.is_empty() {
+                rest.copy_from_slice(champion_team);
+            }
+        };
+        self.session.evaluate_with(teams, &mut fill, &self.failed, self.kind, &mut self.outcomes[..teams * n])
+    }
+
+    /// Whether the next generation's failure mask is this one's.
+    fn same_failures_next(&self) -> bool {
+        match self.failures {
+            Some(plan) if self.generation >= plan.generation => self.failed == self.failed_plan,
+            _ => true,
+        }
+    }
+
+    /// Writes the champion team of generation `g` (each pool's fittest member of this
+    /// generation) into `champion`. Its G is not counted in the calls to G: it measures the
+    /// learner, it is not part of its learning.
+    fn write_champion(&mut self, g: u32) {
         let (n, k, nw) = (self.n_rovers, self.population.parents, self.population.n_weights);
         for j in 0..n {
             let fitness = &self.fitness[j];
             let best = (0..2 * k).fold(0, |b, m| if fitness[m] > fitness[b] { m } else { b });
             self.population.write_member_kept(g, j, best, &mut self.champion[j * nw..(j + 1) * nw]);
         }
-        self.session.evaluate(&self.champion, &self.failed, RewardKind::G, &mut self.champion_out)?;
-        Ok(self.champion_out[0].g as f64)
     }
 
     /// The champion team of the last measured generation (`n_rovers x n_weights`; zeros

@@ -77,13 +77,15 @@ fn every_policy_is_evaluated_exactly_once_per_generation() {
     let (n, nw, k) = (4, domain().n_weights(), 5);
     for g in 0..3u32 {
         let before = t.population.clone();
-        t.step(true).unwrap();
-        let (batch, _, kind) = {
-            let calls = calls.lock().unwrap();
-            calls[calls.len() - 2].clone()
-        };
-        assert_eq!(kind, RewardKind::Dpp);
-        assert_eq!(batch.len(), 2 * k * n * nw, "2k teams of n rovers");
+        let stats = t.step(true).unwrap();
+        let calls = calls.lock().unwrap();
+        // Generation g's batch is call g; the next generation's, evaluated at the end of this
+        // step, carries this generation's champion as its last team.
+        assert_eq!(calls.len(), g as usize + 2);
+        let (batch, _, kind) = &calls[g as usize];
+        assert_eq!(*kind, RewardKind::Dpp);
+        let teams = 2 * k + (g > 0) as usize;
+        assert_eq!(batch.len(), teams * n * nw, "2k teams of n rovers, and the champion before");
         for j in 0..n {
             let evaluated: Vec<Vec<u32>> =
                 (0..2 * k).map(|m| bits(&batch[(m * n + j) * nw..(m * n + j + 1) * nw])).collect();
@@ -101,13 +103,16 @@ fn every_policy_is_evaluated_exactly_once_per_generation() {
             for m in 0..k {
                 assert!(evaluated.contains(&bits(t.population.parent(m, j))), "a survivor was not among the evaluated");
             }
+            // The champion: each pool's fittest (here: the largest first weight) of generation g.
+            let best = evaluated.iter().max_by(|a, b| f32::from_bits(a[0]).total_cmp(&f32::from_bits(b[0]))).unwrap();
+            assert_eq!(&bits(&t.champion()[j * nw..(j + 1) * nw]), best, "champion of pool {j}");
         }
+        let (next, _, kind) = &calls[g as usize + 1];
+        assert_eq!(*kind, RewardKind::Dpp);
+        assert_eq!(bits(&next[2 * k * n * nw..]), bits(t.champion()), "the champion rides in the next batch");
+        // The recording session's G of a team is its first agent's first weight.
+        assert_eq!(stats.performance, Some(t.champion()[0] as f64));
     }
-    // Each generation: one batch of teams, one champion team evaluated with G.
-    let calls = calls.lock().unwrap();
-    assert_eq!(calls.len(), 6);
-    assert_eq!(calls[1].2, RewardKind::G);
-    assert_eq!(calls[1].0.len(), n * nw);
 }
 
 #[test]
@@ -270,14 +275,43 @@ fn failures_start_at_their_generation_and_stay() {
     }
     let expected = failing_rovers(7, 4, 0.5);
     assert_eq!(expected.iter().filter(|&&f| f).count(), 2);
-    for (call, (_, failed, _)) in calls.lock().unwrap().iter().enumerate() {
-        let generation = call / 2;
-        if generation < 3 {
-            assert!(failed.iter().all(|&f| !f), "generation {generation}");
-        } else {
-            assert_eq!(failed, &expected, "generation {generation}");
-        }
+    let none = vec![false; 4];
+    let (n, nw) = (4, domain().n_weights());
+    // Batches 0, 1 and 2 (each from the second on with the champion before it), then the
+    // champion of generation 2 alone: generation 3's batch has the failures, its champion
+    // did not; then batches 3 to 6.
+    let seen: Vec<(usize, Vec<bool>, RewardKind)> =
+        calls.lock().unwrap().iter().map(|(w, failed, kind)| (w.len() / (n * nw), failed.clone(), *kind)).collect();
+    let (batch, first, champion) = ((4, RewardKind::Dpp), (5, RewardKind::Dpp), (1, RewardKind::G));
+    let plan_of_calls = [
+        (batch, &none),
+        (first, &none),
+        (first, &none),
+        (champion, &none),
+        (batch, &expected),
+        (first, &expected),
+        (first, &expected),
+        (first, &expected),
+    ];
+    let wanted: Vec<(usize, Vec<bool>, RewardKind)> =
+        plan_of_calls.iter().map(|&((teams, kind), failed)| (teams, failed.clone(), kind)).collect();
+    assert_eq!(seen, wanted);
+}
+
+#[test]
+fn the_last_generation_measures_its_champion_alone() {
+    let params = CceaParams { pool_size: 2, generations: 3, ..CceaParams::default() };
+    let calls: Calls = Arc::default();
+    let mut t = trial(&params, None, &calls);
+    for _ in 0..3 {
+        assert!(t.step(true).unwrap().performance.is_some());
     }
+    let (n, nw) = (4, domain().n_weights());
+    let seen: Vec<(usize, RewardKind)> =
+        calls.lock().unwrap().iter().map(|(w, _, kind)| (w.len() / (n * nw), *kind)).collect();
+    // No batch of a generation past the last.
+    assert_eq!(seen, [(4, RewardKind::Dpp), (5, RewardKind::Dpp), (5, RewardKind::Dpp), (1, RewardKind::G)]);
+    assert_eq!(bits(&calls.lock().unwrap()[3].0), bits(t.champion()));
 }
 
 #[test]
@@ -298,33 +332,33 @@ fn an_unmeasured_generation_evaluates_no_champion_and_learns_the_same() {
     let params = CceaParams { pool_size: 3, ..CceaParams::default() };
     let (every, some): (Calls, Calls) = (Arc::default(), Arc::default());
     let (mut a, mut b) = (trial(&params, None, &every), trial(&params, None, &some));
-    let (n, nw) = (4, domain().n_weights());
+    let (n, nw, k) = (4, domain().n_weights(), 3);
+    let measured = |g: u32| g % 3 == 2;
     for g in 0..6u32 {
-        let measure = g % 3 == 2;
-        let calls_before = some.lock().unwrap().len();
-        let (x, y) = (a.step(true).unwrap(), b.step(measure).unwrap());
-        // The champion's evaluation is the only difference: one G call of one team.
-        let added: Vec<_> = some.lock().unwrap()[calls_before..].iter().map(|(w, _, k)| (w.len(), *k)).collect();
-        let champion = [(n * nw, RewardKind::G)];
-        assert_eq!(&added[1..], if measure { &champion[..] } else { &[] }, "generation {g}");
-        assert_eq!(y.performance.is_some(), measure, "generation {g}");
-        if measure {
+        let (x, y) = (a.step(true).unwrap(), b.step(measured(g)).unwrap());
+        assert_eq!(y.performance.is_some(), measured(g), "generation {g}");
+        if measured(g) {
             assert_eq!(y.performance, x.performance, "generation {g}");
             assert_eq!(bits(b.champion()), bits(a.champion()), "generation {g}");
         }
         assert!(x.performance.is_some());
         assert_eq!((x.calls_to_g, x.g_computed, x.mean_c), (y.calls_to_g, y.g_computed, y.mean_c));
         // The same batches, so the same parents next.
-        assert_eq!(every.lock().unwrap().last().map(|c| c.2), Some(RewardKind::G));
         for j in 0..n {
-            for m in 0..params.pool_size as usize {
+            for m in 0..k {
                 assert_eq!(bits(a.population.parent(m, j)), bits(b.population.parent(m, j)), "generation {g}");
             }
         }
     }
-    let batches = |calls: &Calls| {
-        calls.lock().unwrap().iter().filter(|c| c.2 == RewardKind::Dpp).map(|c| bits(&c.0)).collect::<Vec<_>>()
+    // One batch per generation (and the next one's), each with the champion of the generation
+    // before it where that one was measured; no other evaluation.
+    let teams = |calls: &Calls| calls.lock().unwrap().iter().map(|c| (c.0.len() / (n * nw), c.2)).collect::<Vec<_>>();
+    let expected = |measure: &dyn Fn(u32) -> bool| {
+        (0..7u32).map(|g| (2 * k + (g > 0 && measure(g - 1)) as usize, RewardKind::Dpp)).collect::<Vec<_>>()
     };
+    assert_eq!(teams(&every), expected(&|_| true));
+    assert_eq!(teams(&some), expected(&measured));
+    let batches =
+        |calls: &Calls| calls.lock().unwrap().iter().map(|c| bits(&c.0[..2 * k * n * nw])).collect::<Vec<_>>();
     assert_eq!(batches(&every), batches(&some));
-    assert_eq!((every.lock().unwrap().len(), some.lock().unwrap().len()), (12, 8));
 }
