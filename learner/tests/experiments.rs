@@ -181,6 +181,17 @@ fn bad_experiments_fail_with_exit_2_before_any_work() {
         assert!(err.contains(named) && err.contains("--in-process"), "{args:?}: {err}");
         assert!(!out_dir.exists(), "{args:?}: work started");
     }
+    // And options for rollouts with an experiment that has none (the stateless domain).
+    for more in [["--no-pin", ""], ["--kernel", "scalar"], ["--service", "s"]] {
+        let out_dir = base.join("never");
+        let mut args = vec!["run", "fig4.2", "--trials", "1", "--out", out_dir.to_str().unwrap()];
+        args.extend(more.into_iter().filter(|a| !a.is_empty()));
+        let out = stepstone(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(more[0]) && err.contains("fig4.2 is of the stateless domain only"), "{args:?}: {err}");
+        assert!(!out_dir.exists(), "{args:?}: work started");
+    }
     let out = stepstone(&["run", "fig9.9"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("preset"));

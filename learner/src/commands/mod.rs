@@ -17,6 +17,22 @@ pub fn kernel_description(kernel: Kernel) -> String {
     format!("{} ({promise})", kernel.name())
 }
 
+/// What a results folder's README names as the kernel of a run without rollouts.
+pub const NO_KERNEL: &str = "none (stateless domain: no rollouts)";
+
+/// Refuses, for `name`, a run of the stateless domain only (no rollouts: it runs in-process,
+/// on `--workers` threads), the options that would only change how rollouts are evaluated:
+/// given, they would do nothing.
+pub fn refuse_rollout_options(args: &crate::cli::EvaluationArgs, service: bool, name: &str) -> Result<(), Failure> {
+    let given = [("--no-pin", args.no_pin), ("--kernel", args.kernel.is_some()), ("--service", service)];
+    match given.iter().find(|(_, given)| *given) {
+        Some((option, _)) => Err(Failure::input(format!(
+            "{option}: {name} is of the stateless domain only, which has no rollouts and no evaluator processes (it runs in-process, on --workers threads)"
+        ))),
+        None => Ok(()),
+    }
+}
+
 /// The `--kernel` argument: a kernel this CPU runs, or the fastest one.
 pub fn kernel_arg(name: Option<&str>) -> Result<Kernel, Failure> {
     let Some(name) = name else { return Ok(Kernel::best()) };

@@ -24,6 +24,9 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     }
     // The stateless domain has no rollouts to hand out: it always runs in-process.
     let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
+    if stateless {
+        super::refuse_rollout_options(&args.evaluation, args.service.is_some(), &experiment.name)?;
+    }
     let domains: Vec<_> = experiment.rover_domains().collect();
     plan.check(&domains, "rover.domain", stateless)?;
     let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
@@ -53,7 +56,8 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         log.progress(done, planned, unit)
     })?;
     log.finish();
-    let provenance = Provenance::collect(backend.name(), super::kernel_description(plan.kernel), trial_threads);
+    let kernel = if stateless { super::NO_KERNEL.to_string() } else { super::kernel_description(plan.kernel) };
+    let provenance = Provenance::collect(backend.name(), kernel, trial_threads);
     write_results(&dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
     log.line(&format!(
         "{}: {} of {} trials in {:.1} s -> {}",

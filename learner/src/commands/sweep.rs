@@ -67,12 +67,13 @@ fn sweep_kernel(name: Option<&str>) -> Result<Kernel, Failure> {
 fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     let mut plan = super::EvaluationPlan::from_args(&args.evaluation)?;
     plan.kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
-    let (sweep, out) = load_checked(
-        file,
-        args.out.as_deref(),
-        &|domains| plan.check(domains, "rover.domain", false),
-        Some(plan.kernel),
-    )?;
+    let check = |domains: &[&stepstone_shared::Domain]| {
+        if domains.is_empty() {
+            super::refuse_rollout_options(&args.evaluation, false, "this sweep")?;
+        }
+        plan.check(domains, "rover.domain", false)
+    };
+    let (sweep, out) = load_checked(file, args.out.as_deref(), &check, Some(plan.kernel))?;
     let missing = sweep.missing(&out);
     let log = Log::new(missing.len(), &sweep.file.name);
     log.line(&format!(
@@ -88,7 +89,9 @@ fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     }
     let stop = Arc::new(AtomicBool::new(false));
     install_interrupt_handler(Arc::clone(&stop));
-    let super::Started { backend, threads, line, .. } = plan.start(false, false, None)?;
+    // A sweep of the stateless domain only has no rollouts: its trials run in-process.
+    let stateless = sweep.cells.iter().all(|cell| cell.experiment.rover_domains().next().is_none());
+    let super::Started { backend, threads, line, .. } = plan.start(stateless, false, None)?;
     if let Some(line) = line {
         log.line(&format!("{}: {line}", sweep.file.name));
     }
@@ -179,6 +182,13 @@ fn chunk_of(out: &Path) -> usize {
 fn slurm(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     if args.chunk == 0 || args.max_running == 0 {
         return Err(Failure::input("--chunk and --max-running must be at least 1"));
+    }
+    // Array tasks run their trials in-process, one at a time: these would do nothing.
+    let ignored = [("--workers", args.evaluation.workers.is_some()), ("--no-pin", args.evaluation.no_pin)];
+    if let Some((option, _)) = ignored.iter().find(|(_, given)| *given) {
+        return Err(Failure::input(format!(
+            "{option} with --slurm: each array task runs its trials in-process, one at a time, on the CPU Slurm gives it (--chunk sets trials per task)"
+        )));
     }
     let kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
     let (sweep, out) = load_checked(file, args.out.as_deref(), &|_| Ok(()), Some(kernel))?;
