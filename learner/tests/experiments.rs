@@ -106,6 +106,13 @@ fn results_folder_is_self_describing() {
     for needle in ["command", "git revision", "CPU", "versions", "wall time", "kernel"] {
         assert!(readme.contains(needle), "README lacks {needle}:\n{readme}");
     }
+    // A stateless run has no rollouts, so no kernel ran.
+    let stateless = temp("folder-stateless");
+    let out = stepstone(&["run", "fig4.2", "--trials", "1", "--no-plots", "--out", stateless.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = read(&stateless, "README.md");
+    assert!(text.contains("| evaluation | in-process, kernel none (stateless domain: no rollouts)"), "{text}");
+    std::fs::remove_dir_all(&stateless).unwrap();
     let curves = read(&dir, "curves.csv");
     assert!(curves.starts_with("reward,trial,generation,calls_to_g,performance,mean_c\n"), "{curves}");
     assert_eq!(curves.lines().count(), 1 + 2 * 5);
