@@ -240,13 +240,18 @@ impl Population {
         let (n, k) = (self.n_pools, self.parents);
         assert_eq!(survivors.len(), n, "survivors of every pool");
         self.keep_generation(generation);
-        let mut next = vec![usize::MAX; 2 * k];
+        // Usually every child was written (and kept) for the batch: then no per-member test,
+        // whose answer, with survivors at random, the branch predictor could not guess.
+        let all_kept = self.kept.iter().all(|&kept| kept);
+        // The next slots of a pool: parents', then children's (and one spare place, written
+        // past the last child by the branch-free gathering of the free slots below).
+        let mut next = vec![usize::MAX; 2 * k + 1];
         let mut taken = vec![false; 2 * k];
         for (j, chosen) in survivors.iter().enumerate() {
             assert_eq!(chosen.len(), k, "k survivors in pool {j}");
             for (m, &member) in chosen.iter().enumerate() {
                 // A child no batch wrote is drawn into its slot now.
-                if member >= k && !self.kept[j * k + member - k] {
+                if !all_kept && member >= k && !self.kept[j * k + member - k] {
                     let mut child = vec![0.0; self.n_weights];
                     self.write_member(generation, j, member, &mut child);
                     self.keep(j, member - k, &child);
@@ -255,11 +260,14 @@ impl Population {
                 assert!(!taken[slot], "member {member} of pool {j} survives twice");
                 (next[m], taken[slot]) = (slot, true);
             }
-            let mut free = (0..2 * k).filter(|&s| !taken[s]);
-            for child in &mut next[k..] {
-                *child = free.next().expect("k slots left over");
+            // The `k` slots left over, in order, without a branch per slot.
+            let mut at = k;
+            for (s, &taken) in taken.iter().enumerate() {
+                next[at] = s;
+                at += usize::from(!taken);
             }
-            self.slots[j * 2 * k..(j + 1) * 2 * k].copy_from_slice(&next);
+            debug_assert_eq!(at, 2 * k);
+            self.slots[j * 2 * k..(j + 1) * 2 * k].copy_from_slice(&next[..2 * k]);
             taken.fill(false);
         }
         // The kept children are the old parents' children.
