@@ -1,10 +1,11 @@
 //! Cooperative coevolution for the continuous rover domain (SPEC section 5, Algorithm 2).
 //!
 //! The parents are stored, and a generation's children once written. Each generation the
-//! pools are shuffled into `2k` teams and the teams are written, parents copied and children mutated on the spot, straight into
-//! the memory evaluation reads (a loaned shared-memory sample with evaluator processes): no
-//! staging copy. Each child has its own random stream, so it can be written again, the
-//! same, for the champion team, for the next parents, or for a batch that must be resent.
+//! pools are shuffled into `2k` teams and the teams are written, parents copied and children
+//! mutated on the spot, straight into the memory evaluation reads (a loaned shared-memory
+//! sample with evaluator processes): no staging copy. Each child has its own random stream,
+//! so it can be written again, the same, for the champion team, for the next parents, or for
+//! a batch that must be resent.
 
 use rand::RngExt;
 use rand::seq::SliceRandom;
@@ -177,7 +178,7 @@ impl Population {
         dst.copy_from_slice(&self.store[self.place(self.slot(j, member), j)]);
     }
 
-    /// Keeps `weights` as child `c` of pool `j` of the generation `children` holds.
+    /// Keeps `weights` as child `c` of pool `j` of generation `children_of`.
     fn keep(&mut self, j: usize, c: usize, weights: &[f32]) {
         let at = self.place(self.slot(j, self.parents + c), j);
         self.store[at].copy_from_slice(weights);
@@ -236,6 +237,9 @@ impl Population {
 
     /// Makes the selected members (per pool, `k` distinct members, in order) the next
     /// parents: their slots become the parents', the pool's other slots the next children's.
+    ///
+    /// # Panics
+    /// If `survivors` does not name `k` distinct members of every pool ([`select`] does).
     pub fn advance(&mut self, generation: u32, survivors: &[Vec<usize>]) {
         let (n, k) = (self.n_pools, self.parents);
         assert_eq!(survivors.len(), n, "survivors of every pool");
