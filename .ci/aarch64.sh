@@ -45,13 +45,13 @@ sed 's/^generations = 4000/generations = 30/; s/^generation = 2000/generation = 
   learner/presets/fig5.10.toml > "$work/fig5.10-short.toml"
 
 failed=0
-compare() { # name, then `stepstone run` arguments
+compare() { # name, then `stepstone run` arguments (a rover run's with `--kernel portable`)
   local name=$1
   shift
   # Bounded: a hang (say, emulated processes that never meet) fails the check, not CI's clock.
-  timeout 300 "$native" run "$@" --trials 1 --kernel portable --no-plots --out "$work/$name-x86_64" 2> /dev/null
+  timeout 300 "$native" run "$@" --trials 1 --no-plots --out "$work/$name-x86_64" 2> /dev/null
   STEPSTONE_EVALUATOR="$work/evaluator" timeout 600 qemu-aarch64 -L "$sysroot" "$arm/stepstone" \
-    run "$@" --trials 1 --kernel portable --no-plots --out "$work/$name-aarch64" 2> /dev/null
+    run "$@" --trials 1 --no-plots --out "$work/$name-aarch64" 2> /dev/null
   local files=0
   for file in "$work/$name-x86_64"/*.csv "$work/$name-x86_64"/*.json; do
     files=$((files + 1))
@@ -65,11 +65,13 @@ compare() { # name, then `stepstone run` arguments
   fi
   echo "aarch64: $name: $files files compared"
 }
-compare fig5.3 fig5.3 --generations 30 --in-process --workers 1
-compare fig5.3-processes fig5.3 --generations 30 --workers 2
-compare fig5.4 fig5.4 --generations 20 --in-process --workers 1
-compare fig5.7 fig5.7 --generations 20 --in-process --workers 1
-compare fig5.10 "$work/fig5.10-short.toml" --in-process --workers 1
+portable="--kernel portable"
+compare fig5.3 fig5.3 --generations 30 --in-process --workers 1 $portable
+compare fig5.3-processes fig5.3 --generations 30 --workers 2 $portable
+compare fig5.4 fig5.4 --generations 20 --in-process --workers 1 $portable
+compare fig5.7 fig5.7 --generations 20 --in-process --workers 1 $portable
+compare fig5.10 "$work/fig5.10-short.toml" --in-process --workers 1 $portable
+# The stateless domain has no rollouts, so no kernel (`--kernel` is refused with it).
 compare fig4.3 fig4.3 --generations 200 --in-process --workers 1
 if [ "$failed" != 0 ]; then
   echo "aarch64: the portable kernel's results differ from x86-64's" >&2

@@ -13,7 +13,11 @@ fi
 start=$(date +%s)
 for p in "${presets[@]}"; do
   rm -rf "results/$p"
-  ./target/release/stepstone run "$p" --out "results/$p" --kernel portable
+  # The rover presets with the exact kernel, so any machine gives these bits; the stateless
+  # ones (fig4.*) have no rollouts, so no kernel.
+  kernel=(--kernel portable)
+  [[ "$p" == fig4.* ]] && kernel=()
+  ./target/release/stepstone run "$p" --out "results/$p" "${kernel[@]}"
   rm -f "results/$p/curves.csv"
 done
 echo "reproduction of ${presets[*]}: $(( $(date +%s) - start )) s wall"

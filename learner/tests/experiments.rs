@@ -106,10 +106,24 @@ fn results_folder_is_self_describing() {
     for needle in ["command", "git revision", "CPU", "versions", "wall time", "kernel"] {
         assert!(readme.contains(needle), "README lacks {needle}:\n{readme}");
     }
-    // A stateless run has no rollouts, so no kernel ran.
+    // A stateless run has no rollouts, so no kernel ran; options for rollouts are named as
+    // doing nothing (a warning: a script may pass them to every experiment).
     let stateless = temp("folder-stateless");
-    let out = stepstone(&["run", "fig4.2", "--trials", "1", "--no-plots", "--out", stateless.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = stepstone(&[
+        "run",
+        "fig4.2",
+        "--trials",
+        "1",
+        "--no-plots",
+        "--kernel",
+        "scalar",
+        "--no-pin",
+        "--out",
+        stateless.to_str().unwrap(),
+    ]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    assert!(log.contains("fig4.2: warning: --no-pin, --kernel changes nothing here"), "{log}");
     let text = read(&stateless, "README.md");
     assert!(text.contains("| evaluation | in-process, kernel none (stateless domain: no rollouts)"), "{text}");
     std::fs::remove_dir_all(&stateless).unwrap();
@@ -186,17 +200,6 @@ fn bad_experiments_fail_with_exit_2_before_any_work() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains(named) && err.contains("--in-process"), "{args:?}: {err}");
-        assert!(!out_dir.exists(), "{args:?}: work started");
-    }
-    // And options for rollouts with an experiment that has none (the stateless domain).
-    for more in [["--no-pin", ""], ["--kernel", "scalar"], ["--service", "s"]] {
-        let out_dir = base.join("never");
-        let mut args = vec!["run", "fig4.2", "--trials", "1", "--out", out_dir.to_str().unwrap()];
-        args.extend(more.into_iter().filter(|a| !a.is_empty()));
-        let out = stepstone(&args);
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
-        assert!(err.contains(more[0]) && err.contains("fig4.2 is of the stateless domain only"), "{args:?}: {err}");
         assert!(!out_dir.exists(), "{args:?}: work started");
     }
     let out = stepstone(&["run", "fig9.9"]);

@@ -155,11 +155,13 @@ fn a_sweep_of_the_stateless_domain_only_runs_in_process() {
     let path = dir.join("s.toml");
     std::fs::write(&path, "name = \"s\"\nexperiments = [\"fig4.2\"]\ntrials = 1\n").unwrap();
     let out = dir.join("o");
-    let run = stepstone(&["sweep", path.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let run = stepstone(&["sweep", path.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-pin"]);
     let log = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "{log}");
-    // No evaluator processes started for trials that have no rollouts.
-    assert!(!log.contains("evaluator process"), "{log}");
+    // No evaluator processes started for trials that have no rollouts, and --no-pin named
+    // as doing nothing.
+    assert!(!log.contains(" on service "), "{log}");
+    assert!(log.contains("s: warning: --no-pin changes nothing here"), "{log}");
     assert_eq!(trial_files(&out).len(), 3, "one trial of each reward");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -197,16 +199,12 @@ fn bad_sweeps_fail_with_exit_2() {
         );
         assert!(!dir.join("o").exists(), "{text}: the sweep's folder was made");
     }
-    // Options that would do nothing: for rollouts in a sweep that has none, and for the
-    // evaluation of a local run in a Slurm script.
-    std::fs::write(&path, "name = \"x\"\nexperiments = [\"fig4.3\"]\n").unwrap();
+    // Options for the evaluation of a local run, which would do nothing in a Slurm script.
     let rover = dir.join("rover.toml");
     std::fs::write(&rover, "name = \"y\"\nexperiments = [\"fig5.3\"]\n").unwrap();
     for (file, more, needle) in [
-        (&path, &["--no-pin"][..], "--no-pin: this sweep is of the stateless domain only"),
-        (&path, &["--kernel", "scalar"][..], "--kernel: this sweep is of the stateless domain only"),
         (&rover, &["--slurm", "--workers", "2"][..], "--workers with --slurm"),
-        (&rover, &["--slurm", "--no-pin"][..], "--no-pin with --slurm"),
+        (&rover, &["--slurm", "--no-pin"], "--no-pin with --slurm"),
     ] {
         let o = dir.join("o");
         let mut args = vec!["sweep", file.to_str().unwrap(), "--out", o.to_str().unwrap()];

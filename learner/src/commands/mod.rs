@@ -20,17 +20,21 @@ pub fn kernel_description(kernel: Kernel) -> String {
 /// What a results folder's README names as the kernel of a run without rollouts.
 pub const NO_KERNEL: &str = "none (stateless domain: no rollouts)";
 
-/// Refuses, for `name`, a run of the stateless domain only (no rollouts: it runs in-process,
-/// on `--workers` threads), the options that would only change how rollouts are evaluated:
-/// given, they would do nothing.
-pub fn refuse_rollout_options(args: &crate::cli::EvaluationArgs, service: bool, name: &str) -> Result<(), Failure> {
-    let given = [("--no-pin", args.no_pin), ("--kernel", args.kernel.is_some()), ("--service", service)];
-    match given.iter().find(|(_, given)| *given) {
-        Some((option, _)) => Err(Failure::input(format!(
-            "{option}: {name} is of the stateless domain only, which has no rollouts and no evaluator processes (it runs in-process, on --workers threads)"
-        ))),
-        None => Ok(()),
-    }
+/// For `name`, a run of the stateless domain only (no rollouts: it runs in-process, on
+/// `--workers` threads), a warning naming the options given that only change how rollouts
+/// are evaluated, so do nothing here. A warning, not an error: a script may pass the same
+/// options to every experiment it runs (as `scripts/reproduce.sh` passes `--kernel`).
+pub fn rollout_options_unused(args: &crate::cli::EvaluationArgs, service: bool, name: &str) -> Option<String> {
+    let given: Vec<&str> = [("--no-pin", args.no_pin), ("--kernel", args.kernel.is_some()), ("--service", service)]
+        .into_iter()
+        .filter_map(|(option, given)| given.then_some(option))
+        .collect();
+    (!given.is_empty()).then(|| {
+        format!(
+            "{name}: warning: {} changes nothing here: the stateless domain has no rollouts and no evaluator processes (it runs in-process, on --workers threads)",
+            given.join(", ")
+        )
+    })
 }
 
 /// The `--kernel` argument: a kernel this CPU runs, or the fastest one.

@@ -24,9 +24,6 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     }
     // The stateless domain has no rollouts to hand out: it always runs in-process.
     let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
-    if stateless {
-        super::refuse_rollout_options(&args.evaluation, args.service.is_some(), &experiment.name)?;
-    }
     let domains: Vec<_> = experiment.rover_domains().collect();
     plan.check(&domains, "rover.domain", stateless)?;
     let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
@@ -37,6 +34,11 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     install_interrupt_handler(Arc::clone(&stop));
     let units = runner::units(&experiment).len();
     let log = Log::new(units, &experiment.name);
+    if stateless
+        && let Some(warning) = super::rollout_options_unused(&args.evaluation, args.service.is_some(), &experiment.name)
+    {
+        log.line(&warning);
+    }
     let super::Started { backend, workers, threads: trial_threads, line } =
         plan.start(stateless, units < plan.workers, args.service.clone())?;
     if let Some(line) = line {

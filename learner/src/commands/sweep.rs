@@ -67,13 +67,12 @@ fn sweep_kernel(name: Option<&str>) -> Result<Kernel, Failure> {
 fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     let mut plan = super::EvaluationPlan::from_args(&args.evaluation)?;
     plan.kernel = sweep_kernel(args.evaluation.kernel.as_deref())?;
-    let check = |domains: &[&stepstone_shared::Domain]| {
-        if domains.is_empty() {
-            super::refuse_rollout_options(&args.evaluation, false, "this sweep")?;
-        }
-        plan.check(domains, "rover.domain", false)
-    };
-    let (sweep, out) = load_checked(file, args.out.as_deref(), &check, Some(plan.kernel))?;
+    let (sweep, out) = load_checked(
+        file,
+        args.out.as_deref(),
+        &|domains| plan.check(domains, "rover.domain", false),
+        Some(plan.kernel),
+    )?;
     let missing = sweep.missing(&out);
     let log = Log::new(missing.len(), &sweep.file.name);
     log.line(&format!(
@@ -91,6 +90,9 @@ fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     install_interrupt_handler(Arc::clone(&stop));
     // A sweep of the stateless domain only has no rollouts: its trials run in-process.
     let stateless = sweep.cells.iter().all(|cell| cell.experiment.rover_domains().next().is_none());
+    if stateless && let Some(warning) = super::rollout_options_unused(&args.evaluation, false, &sweep.file.name) {
+        log.line(&warning);
+    }
     let super::Started { backend, threads, line, .. } = plan.start(stateless, false, None)?;
     if let Some(line) = line {
         log.line(&format!("{}: {line}", sweep.file.name));
