@@ -264,6 +264,9 @@ fn a_changed_sweep_is_refused_in_the_folder_of_the_old_one() {
     ok(&["sweep", "aggregate", f, "--out", o, "--no-plots"]);
     let readme = std::fs::read_to_string(out.join("r-seed4-coupling2").join("README.md")).unwrap();
     assert!(readme.contains("kernel portable (exact: the same bits on every machine), as the sweep's folder records"));
+    // A stateless cell ran no kernel.
+    let readme = std::fs::read_to_string(out.join("fig4.2-seed4-coupling2").join("README.md")).unwrap();
+    assert!(readme.contains("kernel none (stateless domain: no rollouts)"), "{readme}");
     // A damaged record is named, not taken for none.
     let record = std::fs::read(out.join("sweep.json")).unwrap();
     std::fs::write(out.join("sweep.json"), &record[..record.len() / 2]).unwrap();

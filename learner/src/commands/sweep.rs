@@ -244,7 +244,11 @@ fn aggregate(file: &Path, out: Option<&Path>, draw: bool) -> Result<(), Failure>
         results::write_atomic(&dir.join("config.toml"), results::config_toml(&cell.experiment).as_bytes())
             .map_err(|e| Failure::runtime(e.to_string()))?;
         let warnings = std::cell::RefCell::new(Vec::new());
-        write_results(&dir, &cell.experiment, &outcome, &provenance, draw, &|m| {
+        // A stateless cell has no rollouts, so no kernel ran.
+        let stateless = cell.experiment.rover_domains().next().is_none();
+        let stateless_provenance = Provenance { kernel: super::NO_KERNEL.to_string(), ..provenance.clone() };
+        let provenance = if stateless { &stateless_provenance } else { &provenance };
+        write_results(&dir, &cell.experiment, &outcome, provenance, draw, &|m| {
             warnings.borrow_mut().push(m.to_string())
         })?;
         lines.extend(warnings.into_inner());
