@@ -389,9 +389,7 @@ impl<'a> Trial<'a> {
     /// and where the failures start with the next one (its batch has another failure mask).
     pub fn step(&mut self, measure: bool) -> anyhow::Result<GenerationStats> {
         let g = self.generation;
-        if let Some(plan) = self.failures
-            && g >= plan.generation
-        {
+        if self.fails_in(g) {
             self.failed.copy_from_slice(&self.failed_plan);
         }
         let (k, n) = (self.population.parents, self.n_rovers);
@@ -420,7 +418,7 @@ impl<'a> Trial<'a> {
         self.generation += 1;
         let performance = if !measure {
             None
-        } else if g + 1 < self.params.generations && self.same_failures_next() {
+        } else if g + 1 < self.params.generations && (!self.fails_in(g + 1) || self.fails_in(g)) {
             self.population.form_teams(g + 1, &mut self.order);
             self.evaluate_batch(g + 1, true)?;
             self.evaluated = Some(g + 1);
@@ -459,12 +457,9 @@ impl<'a> Trial<'a> {
         self.session.evaluate_with(teams, &mut fill, &self.failed, self.kind, &mut self.outcomes[..teams * n])
     }
 
-    /// Whether the next generation's failure mask is this one's.
-    fn same_failures_next(&self) -> bool {
-        match self.failures {
-            Some(plan) if self.generation >= plan.generation => self.failed == self.failed_plan,
-            _ => true,
-        }
+    /// Whether the failures are in force in generation `g` (the mask is then `failed_plan`).
+    fn fails_in(&self, g: u32) -> bool {
+        self.failures.is_some_and(|plan| g >= plan.generation)
     }
 
     /// Writes the champion team of generation `g` (each pool's fittest member of this

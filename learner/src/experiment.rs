@@ -136,6 +136,12 @@ impl Experiment {
         })
     }
 
+    /// Whether it is of the stateless domain (no rollouts: its trials run on the learner's
+    /// threads, with no evaluation session).
+    pub fn stateless(&self) -> bool {
+        self.rover_domains().next().is_none()
+    }
+
     /// A preset by name, or a TOML file by path.
     pub fn load(spec: &str, overrides: &Overrides) -> Result<Experiment, ConfigError> {
         let text = match PRESETS.iter().find(|(name, _)| *name == spec) {

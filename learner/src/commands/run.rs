@@ -23,7 +23,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         stepstone_shared::wire::ServiceNames::new(name).map_err(|e| Failure::input(format!("--service: {e}")))?;
     }
     // The stateless domain has no rollouts to hand out: it always runs in-process.
-    let stateless = matches!(experiment.variants[0].setting, Setting::Stateless(_));
+    let stateless = experiment.stateless();
     let domains: Vec<_> = experiment.rover_domains().collect();
     plan.check(&domains, "rover.domain", stateless)?;
     let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;

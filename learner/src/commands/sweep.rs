@@ -89,7 +89,7 @@ fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     let stop = Arc::new(AtomicBool::new(false));
     install_interrupt_handler(Arc::clone(&stop));
     // A sweep of the stateless domain only has no rollouts: its trials run in-process.
-    let stateless = sweep.cells.iter().all(|cell| cell.experiment.rover_domains().next().is_none());
+    let stateless = sweep.cells.iter().all(|cell| cell.experiment.stateless());
     if stateless && let Some(warning) = super::rollout_options_unused(&args.evaluation, false, &sweep.file.name) {
         log.line(&warning);
     }
@@ -245,9 +245,8 @@ fn aggregate(file: &Path, out: Option<&Path>, draw: bool) -> Result<(), Failure>
             .map_err(|e| Failure::runtime(e.to_string()))?;
         let warnings = std::cell::RefCell::new(Vec::new());
         // A stateless cell has no rollouts, so no kernel ran.
-        let stateless = cell.experiment.rover_domains().next().is_none();
         let stateless_provenance = Provenance { kernel: super::NO_KERNEL.to_string(), ..provenance.clone() };
-        let provenance = if stateless { &stateless_provenance } else { &provenance };
+        let provenance = if cell.experiment.stateless() { &stateless_provenance } else { &provenance };
         write_results(&dir, &cell.experiment, &outcome, provenance, draw, &|m| {
             warnings.borrow_mut().push(m.to_string())
         })?;
