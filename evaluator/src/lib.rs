@@ -6,7 +6,7 @@
 //! - [`math`]: `exp` and `sigmoid` from correctly rounded operations only.
 //! - [`reward`]: G, D and D++ (Algorithms 3 and 4) on a recorded trajectory, the fast path.
 //! - [`evaluate`]: the batched [`Evaluator`] the learner and the evaluator process call.
-//! - [`reference`]: the plain `f64` reference that follows SPEC.md line by line, for tests
+//! - [`reference`](mod@reference): the plain `f64` reference that follows SPEC.md line by line, for tests
 //!   and benchmarks only.
 //!
 //! **Architecture Invariant:** nothing in this crate draws a random number except

@@ -177,7 +177,7 @@ pub struct EndToEnd {
     /// Team evaluations per second (D++), all client threads together.
     pub rate: f64,
     /// This rate over the in-process single-thread rate at the same batch size: the median,
-    /// over rounds, of the two rates' ratio in each round (see [`paired_ratio`]).
+    /// over rounds, of the two rates' ratio in each round (see `paired_ratio`).
     pub speedup: f64,
     /// This rate over the 1-evaluator-process rate at the same batch size (pool modes), as
     /// `speedup`.
@@ -272,7 +272,7 @@ fn median(mut values: Vec<f64>) -> f64 {
 }
 
 /// In-process single thread, in-process two threads, 1 and 2 evaluator processes, at each
-/// batch size; `budget` per mode and batch size, spread over [`END_TO_END_ROUNDS`] interleaved
+/// batch size; `budget` per mode and batch size, spread over `END_TO_END_ROUNDS` interleaved
 /// rounds. The two in-process threads (a session each, nothing shared, the OS spreads them
 /// over the cores) measure what the machine's two cores give at that moment: on a shared host
 /// that is often less than twice one, and it is the most the 2-process mode can reach.

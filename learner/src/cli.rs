@@ -1,5 +1,9 @@
 //! The command line, as clap derive types. Converted once into validated configs by the
 //! subcommand modules; nothing else in the crate sees these types.
+//!
+//! The doc comments of the types' fields are clap's `--help` text, written for the terminal
+//! (`<name>` is a placeholder there, not an HTML tag).
+#![allow(rustdoc::invalid_html_tags)]
 
 use std::path::PathBuf;
 

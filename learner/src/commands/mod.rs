@@ -122,7 +122,7 @@ pub(crate) fn processes_arg(workers: Option<usize>) -> usize {
 pub struct EvaluationPlan {
     /// Threads with `--in-process`: `--workers`, else one per CPU.
     pub workers: usize,
-    /// Evaluator processes otherwise ([`processes_arg`]).
+    /// Evaluator processes otherwise (`processes_arg`).
     pub processes: usize,
     pub kernel: Kernel,
     pub in_process: bool,
