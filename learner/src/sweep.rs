@@ -388,7 +388,7 @@ impl Sweep {
             if a.name != b.name {
                 return Err(another(format!("its cell {k} is `{}`, this sweep's `{}`", a.name, b.name)));
             }
-            if a.config != b.config {
+            if a.config != b.config && !same_trials(&a.config, &self.cells[k].experiment) {
                 return Err(another(format!("cell `{}` differs: generations, trials or a parameter changed", a.name)));
             }
         }
@@ -413,6 +413,20 @@ impl Sweep {
         }
         Ok(())
     }
+}
+
+/// Whether a cell's experiment as the sweep's record has it (`recorded`, a `config.toml`) runs
+/// the trials `mine` runs, though its text differs: the record was written by a stepstone that
+/// wrote the experiment otherwise (a field added since, which its default fills in) or with
+/// another description (a preset's text edited), neither of which changes a trial. Both are
+/// read as this stepstone reads them and compared as it writes them, descriptions left out.
+fn same_trials(recorded: &str, mine: &Experiment) -> bool {
+    let written = |e: &Experiment| {
+        let mut e = e.clone();
+        e.file.description.clear();
+        crate::results::config_toml(&e)
+    };
+    Experiment::parse(recorded, &Overrides::default()).is_ok_and(|r| written(&r) == written(mine))
 }
 
 #[cfg(test)]

@@ -267,6 +267,34 @@ fn a_changed_sweep_is_refused_in_the_folder_of_the_old_one() {
     // A stateless cell ran no kernel.
     let readme = std::fs::read_to_string(out.join("fig4.2-seed4-coupling2").join("README.md")).unwrap();
     assert!(readme.contains("kernel none (stateless domain: no rollouts)"), "{readme}");
+    // A record written otherwise, for the same trials, is this sweep's: by an older stepstone
+    // that did not write a field it now fills with its default, or before a description was
+    // edited.
+    let record = std::fs::read_to_string(out.join("sweep.json")).unwrap();
+    let mut older: serde_json::Value = serde_json::from_str(&record).unwrap();
+    for cell in older["cells"].as_array_mut().unwrap() {
+        let config = cell["config"].as_str().unwrap();
+        let config = config.lines().filter(|l| !l.starts_with("bounds = ")).collect::<Vec<_>>().join("\n");
+        let config = if config.contains("description = ") {
+            config.replace("description = \"", "description = \"Edited since. ")
+        } else {
+            config.replace("trials = ", "description = \"Added since.\"\ntrials = ")
+        };
+        cell["config"] = config.into();
+    }
+    std::fs::write(out.join("sweep.json"), serde_json::to_string_pretty(&older).unwrap()).unwrap();
+    assert_ne!(std::fs::read_to_string(out.join("sweep.json")).unwrap(), record);
+    ok(&["sweep", "status", f, "--out", o]);
+    ok(&["sweep", f, "--out", o, "--in-process", "--workers", "2"]);
+    // and one with another parameter is still another sweep's.
+    let changed = record.replace("min_distance = 1.0", "min_distance = 1.5");
+    assert_ne!(changed, record);
+    std::fs::write(out.join("sweep.json"), &changed).unwrap();
+    let run = stepstone(&["sweep", "status", f, "--out", o]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(2), "{err}");
+    assert!(err.contains("another sweep") && err.contains("differs"), "{err}");
+    std::fs::write(out.join("sweep.json"), &record).unwrap();
     // A damaged record is named, not taken for none.
     let record = std::fs::read(out.join("sweep.json")).unwrap();
     std::fs::write(out.join("sweep.json"), &record[..record.len() / 2]).unwrap();
