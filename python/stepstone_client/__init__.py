@@ -213,7 +213,9 @@ class Client:
         request_id = self._next_request
         self._next_request += 1
         sample = self._publisher.loan_slice_uninit(max(flat.size, 0))
-        header = sample.user_header().contents
+        # The samples' raw addresses: the binding's `user_header()` and `payload()` wrap them
+        # in ctypes pointers through `typing` look-ups, a tenth of a 30-team request's CPU.
+        header = RequestHeader.from_address(sample.user_header_ptr)
         header.magic = MAGIC
         header.version = VERSION
         header.client_id = self.client_id
@@ -223,15 +225,19 @@ class Client:
         header.weights_per_agent = per_agent
         header.reward_kind = kind
         if flat.size:
-            ctypes.memmove(sample.payload().as_ptr(), flat.ctypes.data, flat.nbytes)
+            ctypes.memmove(sample.payload_ptr, flat.ctypes.data, flat.nbytes)
         sample = sample.assume_init()
         sample.send()
         self._notifier.notify()
-        deadline = time.monotonic() + self.timeout
+        start = time.monotonic()
+        deadline = start + self.timeout
+        # The server's liveness (a read of /proc) at most every 100 ms: checked on every
+        # wake-up, it was about a tenth of a 30-team request's time.
+        next_check = start + 0.1
         while True:
             sample = self._subscriber.receive()
             while sample is not None:
-                h = sample.user_header().contents
+                h = ResponseHeader.from_address(sample.user_header_ptr)
                 if h.client_id == self.client_id and h.request_id == request_id:
                     if h.magic != MAGIC:
                         raise StepstoneError("the server answered with a wrong magic number")
@@ -249,14 +255,21 @@ class Client:
                     outcomes = np.empty(count, dtype=OUTCOME_DTYPE)
                     if count:
                         # Copy exactly `count` outcomes (0.10.0's memory view of a slice is too long).
-                        ctypes.memmove(outcomes.ctypes.data, sample.payload().as_ptr(), count * OUTCOME_DTYPE.itemsize)
+                        ctypes.memmove(outcomes.ctypes.data, sample.payload_ptr, count * OUTCOME_DTYPE.itemsize)
                     header = ResponseHeader.from_buffer_copy(h)
                     sample.delete()
                     return header, outcomes
                 sample.delete()
                 sample = self._subscriber.receive()
-            if self.server_pid and not _alive(self.server_pid):
-                raise ServerGone(f"the stepstone server (pid {self.server_pid}) died while request {request_id} waited")
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now >= next_check:
+                next_check = now + 0.1
+                if self.server_pid and not _alive(self.server_pid):
+                    raise ServerGone(
+                        f"the stepstone server (pid {self.server_pid}) died while request {request_id} waited"
+                    )
+            if now > deadline:
                 raise ServerGone(f"no answer to request {request_id} within {self.timeout} s")
-            self._listener.timed_wait(iox2.Duration.from_millis(100))
+            # Until the next liveness check: a dead server is noticed within about 100 ms.
+            wait_ms = max(1, min(100, int((next_check - now) * 1000) + 1))
+            self._listener.timed_wait(iox2.Duration.from_millis(wait_ms))
