@@ -13,6 +13,10 @@ use stepstone_evaluator::server::process_alive;
 use stepstone_shared::wire::{MAGIC, RequestHeader, ResponseHeader, ServiceNames, VERSION, WireError};
 use stepstone_shared::{AgentOutcome, RewardKind};
 
+/// How often a waiting request checks that the server is alive: a server that dies is
+/// noticed within this.
+pub const LIVENESS_CHECK: Duration = Duration::from_millis(50);
+
 /// A connection to one fitness service.
 pub struct Client {
     _node: Node<ipc::Service>,
@@ -116,7 +120,11 @@ impl Client {
         };
         sample.send().map_err(|e| anyhow!("send request: {e:?}"))?;
         let _ = self.notify.notify();
-        let deadline = Instant::now() + self.timeout;
+        let start = Instant::now();
+        let deadline = start + self.timeout;
+        // The server's liveness (a read of `/proc`) every `LIVENESS_CHECK` while waiting, not
+        // on every wake-up: that was three system calls per request.
+        let mut next_check = start + LIVENESS_CHECK;
         loop {
             while let Some(sample) = self.responses.receive().map_err(|e| anyhow!("receive: {e:?}"))? {
                 let h = *sample.user_header();
@@ -133,15 +141,20 @@ impl Client {
                 out.extend_from_slice(sample.payload());
                 return Ok(h);
             }
-            if self.server_pid != 0 && !process_alive(self.server_pid) {
-                bail!("the stepstone server (pid {}) died while request {request_id} waited", self.server_pid);
+            let now = Instant::now();
+            if now >= next_check {
+                next_check = now + LIVENESS_CHECK;
+                if self.server_pid != 0 && !process_alive(self.server_pid) {
+                    bail!("the stepstone server (pid {}) died while request {request_id} waited", self.server_pid);
+                }
             }
-            if Instant::now() > deadline {
+            if now > deadline {
                 bail!("no answer to request {request_id} within {:?}", self.timeout);
             }
+            // Until the next check at most: a dead server is noticed within `LIVENESS_CHECK`.
             stepstone_shared::wire::wait_for_notification(
                 &self.wake,
-                Duration::from_millis(50),
+                next_check.saturating_duration_since(now).max(Duration::from_millis(1)),
                 stepstone_shared::wire::Notifiers::Several,
             );
         }
