@@ -71,7 +71,7 @@ compare fig5.3-processes fig5.3 --generations 30 --workers 2 $portable
 compare fig5.4 fig5.4 --generations 20 --in-process --workers 1 $portable
 compare fig5.7 fig5.7 --generations 20 --in-process --workers 1 $portable
 compare fig5.10 "$work/fig5.10-short.toml" --in-process --workers 1 $portable
-# The stateless domain has no rollouts, so no kernel (`--kernel` is refused with it).
+# The stateless domain has no rollouts, so no kernel (`--kernel` with it only draws a warning).
 compare fig4.3 fig4.3 --generations 200 --in-process --workers 1
 if [ "$failed" != 0 ]; then
   echo "aarch64: the portable kernel's results differ from x86-64's" >&2
