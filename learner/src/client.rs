@@ -39,6 +39,15 @@ impl Client {
     /// Connects to the service `service` and says hello (learning the server's shape).
     pub fn connect(service: &str) -> anyhow::Result<Client> {
         let names = ServiceNames::new(service).map_err(|e| anyhow!(e))?;
+        // A client that does not connect leaves nothing: iceoryx2 keeps a node's management
+        // segment of the prefix after the node is gone (with no server, nobody else would
+        // remove it).
+        Client::connect_on(service, &names).inspect_err(|_| {
+            let _ = names.remove_files_if_unused();
+        })
+    }
+
+    fn connect_on(service: &str, names: &ServiceNames) -> anyhow::Result<Client> {
         let node = NodeBuilder::new().config(&names.config().map_err(|e| anyhow!(e))?).create::<ipc::Service>()?;
         let name = |what: &str| -> anyhow::Result<ServiceName> { Ok(names.name(what).as_str().try_into()?) };
         let gone = |e: &dyn std::fmt::Debug| anyhow!("no stepstone service `{service}` is running ({e:?})");

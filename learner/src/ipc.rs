@@ -334,10 +334,20 @@ fn spawn(shared_options: &PoolOptions, names: &ServiceNames, core: Option<usize>
 
 impl ProcessPool {
     /// Checks shared memory, cleans stale files, opens the services and spawns the evaluators.
+    /// A pool that does not start leaves no files (and no evaluator it spawned).
     pub fn start(options: PoolOptions) -> anyhow::Result<ProcessPool> {
         let names =
             ServiceNames::new(&options.service.clone().unwrap_or_else(fresh_service_name)).map_err(|e| anyhow!(e))?;
         clean_stale_files();
+        let base = names.base.clone();
+        ProcessPool::start_on(options, names).inspect_err(|_| {
+            // The node and ports are gone with `start_on`; iceoryx2 leaves the prefix's node
+            // management segment behind.
+            let _ = ServiceNames { base }.remove_files_if_unused();
+        })
+    }
+
+    fn start_on(options: PoolOptions, names: ServiceNames) -> anyhow::Result<ProcessPool> {
         let cores = core_ids();
         let spawn_cores: Vec<Option<usize>> = (0..options.processes)
             .map(|k| options.pin.then(|| cores.get(k % cores.len().max(1)).copied()).flatten())
@@ -370,9 +380,18 @@ impl ProcessPool {
         let results: Subscriber<Ipc, [AgentOutcome], ResultHeader> =
             links.results.subscriber_builder().create().map_err(|e| anyhow!("result subscriber: {e:?}"))?;
         let listener = links.result_ready.listener_builder().create().map_err(|e| anyhow!("listener: {e:?}"))?;
-        let mut children = Vec::new();
+        let mut children: Vec<(Child, Option<usize>)> = Vec::new();
         for core in spawn_cores {
-            children.push((spawn(&options, &names, core)?, core));
+            match spawn(&options, &names, core) {
+                Ok(child) => children.push((child, core)),
+                Err(e) => {
+                    for (mut child, _) in children {
+                        let _ = child.kill();
+                        let _ = child.wait();
+                    }
+                    return Err(e);
+                }
+            }
         }
         let shared = Arc::new(Shared {
             node,

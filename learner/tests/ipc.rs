@@ -667,6 +667,37 @@ fn shared_memory_is_what_the_sizing_says_and_grows_linearly_with_the_evaluators(
     );
 }
 
+/// A pool whose evaluators cannot be started fails with the reason and leaves no file of its
+/// run (its node came and went: iceoryx2 keeps the prefix's management segment).
+#[test]
+fn a_pool_that_cannot_start_its_evaluators_leaves_no_files() {
+    let _starts = starts();
+    let service = format!("nostart-{}", std::process::id());
+    let mut options = PoolOptions::new(2);
+    options.service = Some(service.clone());
+    options.executable = Some(PathBuf::from("/nonexistent/stepstone-evaluator"));
+    let err = ProcessPool::start(options).err().expect("must not start").to_string();
+    assert!(err.contains("/nonexistent/stepstone-evaluator"), "{err}");
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    // The command line says so and exits non-zero, with no file of its run either (its name
+    // is fresh: the learner's pid is in it).
+    let dir = temp("nostart");
+    let exp = experiment(&dir, 2, 1);
+    let child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+        .args(["run", exp.to_str().unwrap(), "--no-plots", "--out", dir.join("out").to_str().unwrap()])
+        .env("STEPSTONE_EVALUATOR", "/nonexistent/stepstone-evaluator")
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("cannot start"), "{stderr}");
+    let left = stepstone_shared::wire::find_run_files(&|name| name.starts_with(&format!("stepstone_run-{pid}-")));
+    assert!(left.is_empty(), "left behind: {left:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn too_little_shared_memory_is_a_clear_error_at_start() {
     let _starts = starts();

@@ -93,6 +93,16 @@ fn served_rewards_equal_in_process_rewards_and_bad_requests_are_answered() {
     assert!(stepstone::ipc::files_of(&service).is_empty(), "{:?}", stepstone::ipc::files_of(&service));
 }
 
+/// A client that finds no server says so and leaves nothing behind (its node came and went:
+/// iceoryx2 keeps the prefix's management segment, which no server would remove).
+#[test]
+fn a_client_with_no_server_fails_and_leaves_no_files() {
+    let service = format!("rsnone-{}", std::process::id());
+    let err = Client::connect(&service).err().expect("no server").to_string();
+    assert!(err.contains("no stepstone service"), "{err}");
+    assert!(stepstone::ipc::files_of(&service).is_empty(), "{:?}", stepstone::ipc::files_of(&service));
+}
+
 #[test]
 fn a_dead_server_fails_the_waiting_client_quickly() {
     let service = format!("rsdead-{}", std::process::id());

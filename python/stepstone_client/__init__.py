@@ -123,6 +123,30 @@ def _alive(pid: int) -> bool:
         return False
 
 
+# Where iceoryx2 keeps a service's files: its shared memory, and the records of its
+# services and nodes (stepstone's `wire::RUN_FILE_ROOTS`).
+_FILE_ROOTS = ("/dev/shm", "/tmp/iceoryx2")
+
+
+def _remove_files_if_unused(service: str, config) -> None:
+    """Removes the files of the service's prefix if no node on it is alive (or unknown)."""
+    try:
+        nodes = iox2.Node.list(iox2.ServiceType.Ipc, config)
+    except Exception:
+        return
+    if any(not isinstance(node, iox2.NodeState.Dead) for node in nodes):
+        return
+    prefix = f"stepstone_{service}_"
+    for root in _FILE_ROOTS:
+        for folder, _, files in os.walk(root):
+            for name in files:
+                if name.startswith(prefix):
+                    try:
+                        os.remove(os.path.join(folder, name))
+                    except OSError:
+                        pass
+
+
 class Client:
     """A connection to the fitness service `service` (the `--service` of `stepstone serve`).
 
@@ -158,6 +182,11 @@ class Client:
             request_ready = self._node.service_builder(name("request-ready")).event().open()
             response_ready = self._node.service_builder(name("response-ready")).event().open()
         except Exception as e:  # the binding raises its own error types
+            # A client that does not connect leaves nothing: iceoryx2 keeps the prefix's node
+            # management segment after the node is gone, and with no server nobody else would
+            # remove it.
+            self._node = None
+            _remove_files_if_unused(service, config)
             raise ServerGone(f"no stepstone service `{service}` is running ({e})") from None
         self._publisher = requests.publisher_builder().initial_max_slice_len(1024).allocation_strategy(
             iox2.AllocationStrategy.PowerOfTwo

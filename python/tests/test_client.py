@@ -30,7 +30,7 @@ def stepstone_binary() -> str:
 
 
 def remove_files(service: str) -> None:
-    """Removes what a killed server (or a client that found none) leaves of its prefix."""
+    """Removes what a killed server leaves of its prefix."""
     for root in (pathlib.Path("/dev/shm"), pathlib.Path("/tmp/iceoryx2")):
         if root.exists():
             for path in root.rglob(f"stepstone_{service}_*"):
@@ -189,11 +189,17 @@ print("closed", flush=True)
     assert not files(), files()
 
 
-def test_no_server_is_a_clear_error():
+def test_no_server_is_a_clear_error_and_leaves_no_files():
     service = f"nobody-{os.getpid()}"
     with pytest.raises(ServerGone, match="no stepstone service"):
         Client(service)
-    remove_files(service)
+    left = [
+        str(path)
+        for root in (pathlib.Path("/dev/shm"), pathlib.Path("/tmp/iceoryx2"))
+        if root.exists()
+        for path in root.rglob(f"stepstone_{service}_*")
+    ]
+    assert not left, left
 
 
 def test_a_killed_client_leaves_nothing_behind(server):
