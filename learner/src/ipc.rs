@@ -339,11 +339,11 @@ impl ProcessPool {
         let names =
             ServiceNames::new(&options.service.clone().unwrap_or_else(fresh_service_name)).map_err(|e| anyhow!(e))?;
         clean_stale_files();
-        let base = names.base.clone();
+        let cleanup = names.clone();
         ProcessPool::start_on(options, names).inspect_err(|_| {
             // The node and ports are gone with `start_on`; iceoryx2 leaves the prefix's node
             // management segment behind.
-            let _ = ServiceNames { base }.remove_files_if_unused();
+            let _ = cleanup.remove_files_if_unused();
         })
     }
 

@@ -679,22 +679,20 @@ fn a_pool_that_cannot_start_its_evaluators_leaves_no_files() {
     let err = ProcessPool::start(options).err().expect("must not start").to_string();
     assert!(err.contains("/nonexistent/stepstone-evaluator"), "{err}");
     assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
-    // The command line says so and exits non-zero, with no file of its run either (its name
-    // is fresh: the learner's pid is in it).
+    // The command line says so and exits non-zero, with no file of its run either (a name
+    // given by hand: the next run's cleaning of dead learners' files does not take it).
     let dir = temp("nostart");
     let exp = experiment(&dir, 2, 1);
-    let child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+    let service = format!("nostart-cli-{}", std::process::id());
+    let out = stepstone()
         .args(["run", exp.to_str().unwrap(), "--no-plots", "--out", dir.join("out").to_str().unwrap()])
+        .args(["--service", &service])
         .env("STEPSTONE_EVALUATOR", "/nonexistent/stepstone-evaluator")
-        .stderr(Stdio::piped())
-        .spawn()
+        .output()
         .unwrap();
-    let pid = child.id();
-    let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("cannot start"), "{stderr}");
-    let left = stepstone_shared::wire::find_run_files(&|name| name.starts_with(&format!("stepstone_run-{pid}-")));
-    assert!(left.is_empty(), "left behind: {left:?}");
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -29,12 +29,16 @@ def stepstone_binary() -> str:
     raise RuntimeError("build stepstone first (cargo build --release)")
 
 
+def files_of(service: str) -> list:
+    """The files of the service's prefix that exist."""
+    roots = (pathlib.Path("/dev/shm"), pathlib.Path("/tmp/iceoryx2"))
+    return [path for root in roots if root.exists() for path in root.rglob(f"stepstone_{service}_*")]
+
+
 def remove_files(service: str) -> None:
     """Removes what a killed server leaves of its prefix."""
-    for root in (pathlib.Path("/dev/shm"), pathlib.Path("/tmp/iceoryx2")):
-        if root.exists():
-            for path in root.rglob(f"stepstone_{service}_*"):
-                path.unlink(missing_ok=True)
+    for path in files_of(service):
+        path.unlink(missing_ok=True)
 
 
 def start_server(service: str, domain: pathlib.Path, seed: int = 3, more=()):
@@ -168,12 +172,8 @@ print("closed", flush=True)
     proc.send_signal(signal.SIGTERM)
     proc.wait(timeout=10)
 
-    def files():
-        roots = [pathlib.Path("/dev/shm"), pathlib.Path("/tmp/iceoryx2")]
-        return [p for root in roots if root.exists() for p in root.rglob(f"stepstone_{service}_*")]
-
     # The client still maps the service's files: they stay.
-    assert files(), "the stopped server removed the files of a client still attached"
+    assert files_of(service), "the stopped server removed the files of a client still attached"
     out, err = child.communicate("\n", timeout=30)
     assert out.split() == ["gone", "closed"], (out, err)
     # iceoryx2 says "The static storage was already removed. This could be caused by a
@@ -186,20 +186,14 @@ print("closed", flush=True)
         assert client.evaluate(np.zeros((1, 9, 101), dtype=np.float32))["G"].shape == (1, 9)
     again.send_signal(signal.SIGTERM)
     again.wait(timeout=10)
-    assert not files(), files()
+    assert not files_of(service), files_of(service)
 
 
 def test_no_server_is_a_clear_error_and_leaves_no_files():
     service = f"nobody-{os.getpid()}"
     with pytest.raises(ServerGone, match="no stepstone service"):
         Client(service)
-    left = [
-        str(path)
-        for root in (pathlib.Path("/dev/shm"), pathlib.Path("/tmp/iceoryx2"))
-        if root.exists()
-        for path in root.rglob(f"stepstone_{service}_*")
-    ]
-    assert not left, left
+    assert not files_of(service), files_of(service)
 
 
 def test_a_killed_client_leaves_nothing_behind(server):
