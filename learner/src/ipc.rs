@@ -149,6 +149,9 @@ struct State {
     children: Vec<(Child, Option<usize>)>,
     shutting_down: bool,
     dispatcher_error: Option<String>,
+    /// Why the last respawn failed, until one succeeds: with no evaluator left, attached or
+    /// running, a batch then fails at once instead of waiting for one to attach.
+    respawn_failure: Option<String>,
     /// Result buffers the trials have copied out, for the dispatcher to reuse.
     spare_results: Vec<Vec<AgentOutcome>>,
 }
@@ -651,8 +654,14 @@ fn check_liveness(shared: &Shared) {
         if shared.options.respawn && !state.shutting_down {
             log_line(&format!("stepstone: evaluator {pid} exited ({status}); starting another"));
             match spawn(&shared.options, &shared.names, core) {
-                Ok(child) => state.children.push((child, core)),
-                Err(e) => log_line(&format!("stepstone: cannot respawn an evaluator: {e:#}")),
+                Ok(child) => {
+                    state.children.push((child, core));
+                    state.respawn_failure = None;
+                }
+                Err(e) => {
+                    log_line(&format!("stepstone: cannot respawn an evaluator: {e:#}"));
+                    state.respawn_failure = Some(format!("{e:#}"));
+                }
             }
         }
     }
@@ -788,6 +797,12 @@ impl PoolSession {
                     let attached = state.evaluators.get_mut(&pid).expect("chosen among them");
                     attached.load += 1;
                     break (pid, Arc::clone(&attached.outbox), id, start);
+                }
+                if state.evaluators.is_empty()
+                    && state.children.is_empty()
+                    && let Some(e) = &state.respawn_failure
+                {
+                    bail!("every evaluator process is gone and none could be started again: {e}");
                 }
                 if Instant::now() >= deadline {
                     bail!(

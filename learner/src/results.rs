@@ -10,9 +10,30 @@ use crate::experiment::Experiment;
 use crate::runner::{RunOutcome, TrialRecord};
 use crate::stats::{Estimate, estimate};
 
+/// A run's output folder, made by [`prepare_dir`], with the folders that call created.
+#[derive(Debug)]
+pub struct OutputDir {
+    pub path: PathBuf,
+    /// The folders [`prepare_dir`] created, the innermost first (`path` itself, then its
+    /// parents that were missing too).
+    created: Vec<PathBuf>,
+}
+
+impl OutputDir {
+    /// Removes the folders [`prepare_dir`] created, for a run that could not start. Only empty
+    /// ones: whatever anybody wrote into them since stays.
+    pub fn discard(&self) {
+        for dir in &self.created {
+            if std::fs::remove_dir(dir).is_err() {
+                return;
+            }
+        }
+    }
+}
+
 /// Picks and creates the output folder before any work starts: `out` as given, or
 /// `results/<date>-<name>` (with `-2`, `-3`, ... when taken). Fails if it cannot be written.
-pub fn prepare_dir(out: Option<&Path>, experiment: &Experiment) -> Result<PathBuf, String> {
+pub fn prepare_dir(out: Option<&Path>, experiment: &Experiment) -> Result<OutputDir, String> {
     let dir = match out {
         Some(dir) => dir.to_path_buf(),
         None => {
@@ -26,11 +47,17 @@ pub fn prepare_dir(out: Option<&Path>, experiment: &Experiment) -> Result<PathBu
             dir
         }
     };
+    let created: Vec<PathBuf> =
+        dir.ancestors().take_while(|d| !d.as_os_str().is_empty() && !d.exists()).map(Path::to_path_buf).collect();
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: cannot create the output folder: {e}", dir.display()))?;
-    let probe = dir.join(".stepstone-write-test");
-    std::fs::write(&probe, b"").map_err(|e| format!("{}: output folder is not writable: {e}", dir.display()))?;
+    let made = OutputDir { path: dir, created };
+    let probe = made.path.join(".stepstone-write-test");
+    if let Err(e) = std::fs::write(&probe, b"") {
+        made.discard();
+        return Err(format!("{}: output folder is not writable: {e}", made.path.display()));
+    }
     let _ = std::fs::remove_file(probe);
-    Ok(dir)
+    Ok(made)
 }
 
 /// Today's date, UTC, `YYYY-MM-DD`.
@@ -173,6 +200,8 @@ pub struct Summary {
     pub trials_planned: usize,
     pub trials_finished: usize,
     pub interrupted: bool,
+    /// Why the run stopped early when a trial failed (`null` otherwise).
+    pub failure: Option<String>,
     pub results: Vec<SummaryEntry>,
 }
 
@@ -202,6 +231,7 @@ pub fn summary(experiment: &Experiment, outcome: &RunOutcome, curves: &[MeanCurv
         trials_planned: outcome.planned,
         trials_finished: outcome.records.len(),
         interrupted: outcome.interrupted,
+        failure: outcome.failure.clone(),
         results,
     }
 }
@@ -298,7 +328,14 @@ pub fn readme(
         provenance.backend, provenance.kernel, provenance.workers
     );
     let _ = writeln!(s, "| wall time | {:.1} s |", outcome.wall.as_secs_f64());
-    let status = if outcome.interrupted { "interrupted: only finished trials are kept" } else { "complete" };
+    let status = match (&outcome.failure, outcome.interrupted) {
+        // In a table cell: no line breaks, and its bars escaped.
+        (Some(failure), _) => {
+            format!("failed: {}; only finished trials are kept", failure.replace('\n', " ").replace('|', "\\|"))
+        }
+        (None, true) => "interrupted: only finished trials are kept".to_string(),
+        (None, false) => "complete".to_string(),
+    };
     let _ = writeln!(s, "| trials | {} of {} finished ({status}) |", outcome.records.len(), outcome.planned);
     let _ = writeln!(s, "| seed | {} |\n", experiment.seed);
     let _ = writeln!(s, "## Final performance (mean and 95% interval over trials)\n");

@@ -59,7 +59,11 @@ pub struct RunOutcome {
     /// Finished trials, ordered by (variant, reward, trial).
     pub records: Vec<TrialRecord>,
     pub planned: usize,
+    /// Fewer trials finished than planned: the run was stopped (by the user, or by `failure`).
     pub interrupted: bool,
+    /// Why the run stopped early, when a trial failed (an evaluation error): the first such
+    /// error. The trials that had finished are in `records` all the same.
+    pub failure: Option<String>,
     pub wall: Duration,
 }
 
@@ -178,7 +182,10 @@ pub fn run_unit(
 }
 
 /// Runs every trial of `experiment` on a pool of `workers` threads. Results do not depend on
-/// `workers` or on the order trials finish in.
+/// `workers` or on the order trials finish in. A trial that fails stops the others; the
+/// outcome then holds the trials that finished and the first failure (`RunOutcome::failure`),
+/// so that a caller can keep them. The error is only for a run that cannot start (its thread
+/// pool).
 pub fn run(
     experiment: &Experiment,
     backend: &dyn Backend,
@@ -210,20 +217,17 @@ pub fn run(
             .collect()
     });
     let mut records = Vec::new();
-    let mut first_error = None;
+    let mut failure = None;
     for r in results {
         match r {
             Ok(Some(record)) => records.push(record),
             Ok(None) => {}
             Err(e) => {
-                first_error.get_or_insert(e);
+                failure.get_or_insert_with(|| format!("{e:#}"));
             }
         }
     }
-    if let Some(e) = first_error {
-        return Err(e);
-    }
     records.sort_by_key(|r| r.unit);
     let interrupted = records.len() < planned;
-    Ok(RunOutcome { records, planned, interrupted, wall: start.elapsed() })
+    Ok(RunOutcome { records, planned, interrupted, failure, wall: start.elapsed() })
 }

@@ -211,7 +211,13 @@ impl Sweep {
     pub fn outcome(&self, out: &Path, c: usize) -> anyhow::Result<RunOutcome> {
         let records = self.records(out, c)?;
         let planned = self.trials.iter().filter(|(cell, _)| *cell == c).count();
-        Ok(RunOutcome { interrupted: records.len() < planned, records, planned, wall: std::time::Duration::ZERO })
+        Ok(RunOutcome {
+            interrupted: records.len() < planned,
+            records,
+            planned,
+            failure: None,
+            wall: std::time::Duration::ZERO,
+        })
     }
 }
 

@@ -11,7 +11,9 @@ use stepstone_shared::RewardKind;
 
 fn run(text: &str, workers: usize) -> RunOutcome {
     let e = Experiment::parse(text, &Overrides::default()).unwrap();
-    runner::run(&e, &InProcess::new(), workers, &AtomicBool::new(false), &|_, _, _| {}).unwrap()
+    let outcome = runner::run(&e, &InProcess::new(), workers, &AtomicBool::new(false), &|_, _, _| {}).unwrap();
+    assert_eq!(outcome.failure, None);
+    outcome
 }
 
 fn final_mean(outcome: &RunOutcome, reward: RewardKind) -> f64 {
@@ -47,6 +49,47 @@ fn rover_coupling_3_dpp_beats_g_after_a_few_hundred_generations() {
     );
     let (g, dpp) = (final_mean(&outcome, RewardKind::G), final_mean(&outcome, RewardKind::Dpp));
     assert!(dpp > 1.1 * g, "G {g}, D++ {dpp}");
+}
+
+/// In-process evaluation whose sessions after the first `good` fail to open.
+struct FailsAfter {
+    good: usize,
+    opened: std::sync::atomic::AtomicUsize,
+}
+
+impl stepstone::eval::Backend for FailsAfter {
+    fn open(
+        &self,
+        domain: &stepstone_shared::Domain,
+        world_seed: u64,
+    ) -> anyhow::Result<Box<dyn stepstone::eval::Session>> {
+        if self.opened.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= self.good {
+            anyhow::bail!("no evaluator for this trial");
+        }
+        InProcess::new().open(domain, world_seed)
+    }
+
+    fn name(&self) -> String {
+        "fails-after".into()
+    }
+}
+
+/// A trial that fails stops the run, and the trials that finished before it are in the
+/// outcome with the failure: the same records an undisturbed run has for them.
+#[test]
+fn a_failed_trial_keeps_the_finished_ones() {
+    let text = "name = \"f\"\ntrials = 3\nseed = 5\nrewards = [\"G\", \"Dpp\"]\n[rover.learner]\ngenerations = 20\npool_size = 4\n[rover.domain]\nrovers = [4]\npois = 4\ncoupling = 2";
+    let whole = run(text, 1);
+    let e = Experiment::parse(text, &Overrides::default()).unwrap();
+    let backend = FailsAfter { good: 2, opened: Default::default() };
+    let outcome = runner::run(&e, &backend, 1, &AtomicBool::new(false), &|_, _, _| {}).unwrap();
+    assert_eq!(outcome.failure.as_deref(), Some("no evaluator for this trial"));
+    assert!(outcome.interrupted);
+    assert_eq!((outcome.records.len(), outcome.planned), (2, 6));
+    for record in &outcome.records {
+        let same = whole.records.iter().find(|r| r.unit == record.unit).unwrap();
+        assert_eq!(record.points, same.points);
+    }
 }
 
 fn stepstone(args: &[&str]) -> std::process::Output {

@@ -162,6 +162,90 @@ fn an_evaluator_killed_mid_run_loses_nothing() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A run whose evaluators die and cannot be started again fails at once (not after the 30 s
+/// a batch waits for an evaluator to attach), with exit code 1 and the reason, and writes the
+/// trials that had finished: the same rows an undisturbed run writes for them.
+#[test]
+fn a_run_that_loses_its_evaluators_for_good_keeps_its_finished_trials() {
+    use std::io::BufRead;
+    let _starts = starts();
+    let dir = temp("lost-evaluators");
+    let exp = experiment(&dir, 1500, 4);
+    let exp = exp.to_str().unwrap();
+    let quiet = dir.join("quiet");
+    run_ok(&["run", exp, "--out", quiet.to_str().unwrap(), "--no-plots", "--in-process"]);
+    // An evaluator that can be started once: the script removes itself, then becomes the
+    // evaluator, so the respawn after the kill finds nothing to start.
+    let script = dir.join("evaluator-once.sh");
+    std::fs::write(&script, format!("#!/bin/sh\nrm -f \"$0\"\nexec '{}' \"$@\"\n", evaluator_exe().display())).unwrap();
+    std::fs::set_permissions(&script, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let failed = dir.join("failed");
+    let mut child = stepstone()
+        .args(["run", exp, "--out", failed.to_str().unwrap(), "--no-plots", "--workers", "1"])
+        .env("STEPSTONE_EVALUATOR", &script)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = String::new();
+    let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut service = None;
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        stderr.push_str(&line);
+        stderr.push('\n');
+        if let Some((_, name)) = line.split_once("on service ") {
+            service = Some(name.trim().to_string());
+        }
+        if line.contains("trial 1/8 done") {
+            break;
+        }
+    }
+    let service = service.expect("the learner logs its service");
+    let victims = evaluator_children(child.id());
+    assert_eq!(victims.len(), 1, "{stderr}");
+    // SAFETY: sending a signal to a process id has no memory-safety preconditions.
+    unsafe { libc::kill(victims[0] as i32, libc::SIGKILL) };
+    let killed_at = Instant::now();
+    for line in lines {
+        stderr.push_str(&line.unwrap());
+        stderr.push('\n');
+    }
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    assert!(killed_at.elapsed() < Duration::from_secs(20), "the run waited for an evaluator: {stderr}");
+    assert!(stderr.contains("none could be started again"), "{stderr}");
+    assert!(stderr.contains("trials finished and were written to"), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_str(&read(&failed, "summary.json")).unwrap();
+    let finished = summary["trials_finished"].as_u64().unwrap();
+    assert!((1..8).contains(&finished), "{finished} trials finished: make the run longer");
+    assert!(summary["failure"].as_str().unwrap().contains("none could be started again"), "{summary}");
+    assert!(read(&failed, "README.md").contains("failed: every evaluator process is gone"));
+    // The finished trials' rows, exactly as the undisturbed run wrote them.
+    let all = read(&quiet, "curves.csv");
+    let kept = read(&failed, "curves.csv");
+    let trials: std::collections::BTreeSet<(&str, &str)> = kept
+        .lines()
+        .skip(1)
+        .map(|row| {
+            let mut fields = row.split(',');
+            (fields.next().unwrap(), fields.next().unwrap())
+        })
+        .collect();
+    assert_eq!(trials.len() as u64, finished);
+    let expected: Vec<&str> = all
+        .lines()
+        .enumerate()
+        .filter(|&(i, row)| {
+            let mut fields = row.split(',');
+            i == 0 || trials.contains(&(fields.next().unwrap(), fields.next().unwrap()))
+        })
+        .map(|(_, row)| row)
+        .collect();
+    assert_eq!(kept.lines().collect::<Vec<_>>(), expected);
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A learner running `exp` with 2 evaluator processes, its service name (which it logs) and
 /// its evaluators, once both have started.
 fn start_learner(exp: &Path, out: &Path) -> (Child, String, Vec<u32>) {
@@ -685,7 +769,7 @@ fn a_pool_that_cannot_start_its_evaluators_leaves_no_files() {
     let exp = experiment(&dir, 2, 1);
     let service = format!("nostart-cli-{}", std::process::id());
     let out = stepstone()
-        .args(["run", exp.to_str().unwrap(), "--no-plots", "--out", dir.join("out").to_str().unwrap()])
+        .args(["run", exp.to_str().unwrap(), "--no-plots", "--out", dir.join("new/out").to_str().unwrap()])
         .args(["--service", &service])
         .env("STEPSTONE_EVALUATOR", "/nonexistent/stepstone-evaluator")
         .output()
@@ -693,6 +777,20 @@ fn a_pool_that_cannot_start_its_evaluators_leaves_no_files() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("cannot start"), "{stderr}");
     assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    // Nor a results folder: it was made for the run (its missing parent too) and stays empty.
+    assert!(!dir.join("new").exists(), "the folder of a run that did not start is left");
+    // An earlier run's folder given as `--out` keeps its files as they were.
+    let earlier = dir.join("earlier");
+    std::fs::create_dir_all(&earlier).unwrap();
+    std::fs::write(earlier.join("config.toml"), "# an earlier run\n").unwrap();
+    let out = stepstone()
+        .args(["run", exp.to_str().unwrap(), "--no-plots", "--out", earlier.to_str().unwrap()])
+        .args(["--service", &service])
+        .env("STEPSTONE_EVALUATOR", "/nonexistent/stepstone-evaluator")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(read(&earlier, "config.toml"), "# an earlier run\n");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

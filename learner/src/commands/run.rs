@@ -26,9 +26,8 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     let stateless = experiment.stateless();
     let domains: Vec<_> = experiment.rover_domains().collect();
     plan.check(&domains, "rover.domain", stateless)?;
-    let dir = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
-    results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
-        .map_err(|e| Failure::input(format!("{}: {e}", dir.join("config.toml").display())))?;
+    let out = results::prepare_dir(args.out.as_deref(), &experiment).map_err(Failure::Input)?;
+    let dir = out.path.as_path();
 
     let stop = Arc::new(AtomicBool::new(false));
     install_interrupt_handler(Arc::clone(&stop));
@@ -39,8 +38,18 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     {
         log.line(&warning);
     }
+    // The evaluation started before anything is written: a run whose evaluators cannot start
+    // leaves no folder behind, and the files of an earlier run in `--out` as they were.
     let super::Started { backend, workers, threads: trial_threads, line } =
-        plan.start(stateless, units < plan.workers, args.service.clone())?;
+        match plan.start(stateless, units < plan.workers, args.service.clone()) {
+            Ok(started) => started,
+            Err(e) => {
+                out.discard();
+                return Err(e);
+            }
+        };
+    results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
+        .map_err(|e| Failure::input(format!("{}: {e}", dir.join("config.toml").display())))?;
     if let Some(line) = line {
         log.line(&format!("{}: {line}", experiment.name));
     }
@@ -60,7 +69,7 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     log.finish();
     let kernel = if stateless { super::NO_KERNEL.to_string() } else { super::kernel_description(plan.kernel) };
     let provenance = Provenance::collect(backend.name(), kernel, trial_threads);
-    write_results(&dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
+    write_results(dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
     log.line(&format!(
         "{}: {} of {} trials in {:.1} s -> {}",
         experiment.name,
@@ -69,6 +78,14 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         outcome.wall.as_secs_f64(),
         dir.display()
     ));
+    if let Some(failure) = &outcome.failure {
+        return Err(Failure::runtime(format!(
+            "{failure}; {} of {} trials finished and were written to {}",
+            outcome.records.len(),
+            outcome.planned,
+            dir.display()
+        )));
+    }
     if outcome.interrupted {
         return Err(Failure::Interrupted(format!(
             "interrupted: {} of {} trials finished and were written to {}",

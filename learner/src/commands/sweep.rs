@@ -110,8 +110,16 @@ fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
         })
     });
     log.finish();
-    result.map_err(|e| Failure::runtime(format!("{e:#}")))?;
     let left = sweep.missing(&out).len();
+    if let Err(e) = result {
+        // Every finished trial is in its file already.
+        return Err(Failure::runtime(format!(
+            "{e:#}; {} of {} trials are done and kept in {}: run the sweep again to finish",
+            sweep.trials.len() - left,
+            sweep.trials.len(),
+            out.display()
+        )));
+    }
     if left > 0 {
         return Err(Failure::Interrupted(format!(
             "interrupted: {left} trials still missing; run the sweep again to finish"
