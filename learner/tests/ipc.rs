@@ -162,26 +162,20 @@ fn an_evaluator_killed_mid_run_loses_nothing() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// A run whose evaluators die and cannot be started again fails at once (not after the 30 s
-/// a batch waits for an evaluator to attach), with exit code 1 and the reason, and writes the
-/// trials that had finished: the same rows an undisturbed run writes for them.
-#[test]
-fn a_run_that_loses_its_evaluators_for_good_keeps_its_finished_trials() {
+/// Runs `stepstone args` (a run or a sweep, on one evaluator process) with an evaluator that
+/// can be started once (a script that removes itself, then becomes the evaluator) and kills
+/// that evaluator once the first trial is done, so the respawn finds nothing to start. Checks
+/// that the command then fails at once (not after the 30 s a batch waits for an evaluator to
+/// attach), with exit code 1 and the reason, and leaves no shared-memory file; returns its
+/// stderr.
+fn lose_the_evaluator_after_the_first_trial(dir: &Path, args: &[&str]) -> String {
     use std::io::BufRead;
-    let _starts = starts();
-    let dir = temp("lost-evaluators");
-    let exp = experiment(&dir, 1500, 4);
-    let exp = exp.to_str().unwrap();
-    let quiet = dir.join("quiet");
-    run_ok(&["run", exp, "--out", quiet.to_str().unwrap(), "--no-plots", "--in-process"]);
-    // An evaluator that can be started once: the script removes itself, then becomes the
-    // evaluator, so the respawn after the kill finds nothing to start.
     let script = dir.join("evaluator-once.sh");
     std::fs::write(&script, format!("#!/bin/sh\nrm -f \"$0\"\nexec '{}' \"$@\"\n", evaluator_exe().display())).unwrap();
     std::fs::set_permissions(&script, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
-    let failed = dir.join("failed");
     let mut child = stepstone()
-        .args(["run", exp, "--out", failed.to_str().unwrap(), "--no-plots", "--workers", "1"])
+        .args(args)
+        .args(["--workers", "1"])
         .env("STEPSTONE_EVALUATOR", &script)
         .stderr(Stdio::piped())
         .spawn()
@@ -196,7 +190,7 @@ fn a_run_that_loses_its_evaluators_for_good_keeps_its_finished_trials() {
         if let Some((_, name)) = line.split_once("on service ") {
             service = Some(name.trim().to_string());
         }
-        if line.contains("trial 1/8 done") {
+        if line.contains(": trial 1/") {
             break;
         }
     }
@@ -213,7 +207,24 @@ fn a_run_that_loses_its_evaluators_for_good_keeps_its_finished_trials() {
     let status = child.wait().unwrap();
     assert_eq!(status.code(), Some(1), "{stderr}");
     assert!(killed_at.elapsed() < Duration::from_secs(20), "the run waited for an evaluator: {stderr}");
-    assert!(stderr.contains("none could be started again"), "{stderr}");
+    assert!(stderr.contains("every evaluator process is gone and none could be started again"), "{stderr}");
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    stderr
+}
+
+/// A run that loses its evaluators for good writes the trials that had finished: the same
+/// rows an undisturbed run writes for them, with the failure in its README and summary.
+#[test]
+fn a_run_that_loses_its_evaluators_for_good_keeps_its_finished_trials() {
+    let _starts = starts();
+    let dir = temp("lost-evaluators");
+    let exp = experiment(&dir, 1500, 4);
+    let exp = exp.to_str().unwrap();
+    let quiet = dir.join("quiet");
+    run_ok(&["run", exp, "--out", quiet.to_str().unwrap(), "--no-plots", "--in-process"]);
+    let failed = dir.join("failed");
+    let stderr =
+        lose_the_evaluator_after_the_first_trial(&dir, &["run", exp, "--out", failed.to_str().unwrap(), "--no-plots"]);
     assert!(stderr.contains("trials finished and were written to"), "{stderr}");
     let summary: serde_json::Value = serde_json::from_str(&read(&failed, "summary.json")).unwrap();
     let finished = summary["trials_finished"].as_u64().unwrap();
@@ -242,7 +253,27 @@ fn a_run_that_loses_its_evaluators_for_good_keeps_its_finished_trials() {
         .map(|(_, row)| row)
         .collect();
     assert_eq!(kept.lines().collect::<Vec<_>>(), expected);
-    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// So does a sweep: its finished trials' files stay, the error says how many, and the sweep
+/// run again finishes the rest.
+#[test]
+fn a_sweep_that_loses_its_evaluators_for_good_keeps_its_finished_trials() {
+    let _starts = starts();
+    let dir = temp("lost-evaluators-sweep");
+    experiment(&dir, 1500, 4);
+    let file = dir.join("sweep.toml");
+    std::fs::write(&file, "name = \"lost\"\nexperiments = [\"exp.toml\"]\nseeds = [3]\ngenerations = 600\n").unwrap();
+    let (file, out) = (file.to_str().unwrap(), dir.join("out"));
+    let stderr = lose_the_evaluator_after_the_first_trial(&dir, &["sweep", file, "--out", out.to_str().unwrap()]);
+    let (before, _) = stderr.split_once(" of 8 trials are done and kept in ").unwrap_or_else(|| panic!("{stderr}"));
+    let done: usize = before.rsplit(' ').next().unwrap().parse().unwrap();
+    assert!((1..8).contains(&done), "{done} trials done: make the trials longer");
+    let status = stepstone().args(["sweep", "status", file, "--out", out.to_str().unwrap()]).output().unwrap();
+    let status = String::from_utf8_lossy(&status.stdout);
+    assert!(status.contains(&format!("{done} of 8 trials done")), "{status}");
+    run_ok(&["sweep", file, "--out", out.to_str().unwrap(), "--in-process"]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
