@@ -162,6 +162,47 @@ fn an_evaluator_killed_mid_run_loses_nothing() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A started `stepstone` command (a run or a sweep), once its first trial is done: the child,
+/// what it wrote to stderr so far, the rest of its stderr to come, and its service.
+struct FirstTrial {
+    child: Child,
+    stderr: String,
+    rest: std::io::Lines<std::io::BufReader<std::process::ChildStderr>>,
+    service: String,
+}
+
+impl FirstTrial {
+    fn wait_for(mut cmd: Command) -> FirstTrial {
+        use std::io::BufRead;
+        let mut child = cmd.stderr(Stdio::piped()).spawn().unwrap();
+        let mut stderr = String::new();
+        let mut rest = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+        let mut service = None;
+        for line in rest.by_ref() {
+            let line = line.unwrap();
+            stderr.push_str(&line);
+            stderr.push('\n');
+            if let Some((_, name)) = line.split_once("on service ") {
+                service = Some(name.trim().to_string());
+            }
+            if line.contains(": trial 1/") {
+                break;
+            }
+        }
+        let service = service.unwrap_or_else(|| panic!("the learner logs its service: {stderr}"));
+        FirstTrial { child, stderr, rest, service }
+    }
+
+    /// Its exit status and all its stderr, once it has exited.
+    fn finish(mut self) -> (std::process::ExitStatus, String) {
+        for line in self.rest {
+            self.stderr.push_str(&line.unwrap());
+            self.stderr.push('\n');
+        }
+        (self.child.wait().unwrap(), self.stderr)
+    }
+}
+
 /// Runs `stepstone args` (a run or a sweep, on one evaluator process) with an evaluator that
 /// can be started once (a script that removes itself, then becomes the evaluator) and kills
 /// that evaluator once the first trial is done, so the respawn finds nothing to start. Checks
@@ -169,47 +210,58 @@ fn an_evaluator_killed_mid_run_loses_nothing() {
 /// attach), with exit code 1 and the reason, and leaves no shared-memory file; returns its
 /// stderr.
 fn lose_the_evaluator_after_the_first_trial(dir: &Path, args: &[&str]) -> String {
-    use std::io::BufRead;
     let script = dir.join("evaluator-once.sh");
     std::fs::write(&script, format!("#!/bin/sh\nrm -f \"$0\"\nexec '{}' \"$@\"\n", evaluator_exe().display())).unwrap();
     std::fs::set_permissions(&script, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
-    let mut child = stepstone()
-        .args(args)
-        .args(["--workers", "1"])
-        .env("STEPSTONE_EVALUATOR", &script)
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut stderr = String::new();
-    let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
-    let mut service = None;
-    for line in lines.by_ref() {
-        let line = line.unwrap();
-        stderr.push_str(&line);
-        stderr.push('\n');
-        if let Some((_, name)) = line.split_once("on service ") {
-            service = Some(name.trim().to_string());
-        }
-        if line.contains(": trial 1/") {
-            break;
-        }
-    }
-    let service = service.expect("the learner logs its service");
-    let victims = evaluator_children(child.id());
-    assert_eq!(victims.len(), 1, "{stderr}");
+    let mut cmd = stepstone();
+    cmd.args(args).args(["--workers", "1"]).env("STEPSTONE_EVALUATOR", &script);
+    let started = FirstTrial::wait_for(cmd);
+    let service = started.service.clone();
+    let victims = evaluator_children(started.child.id());
+    assert_eq!(victims.len(), 1, "{}", started.stderr);
     // SAFETY: sending a signal to a process id has no memory-safety preconditions.
     unsafe { libc::kill(victims[0] as i32, libc::SIGKILL) };
     let killed_at = Instant::now();
-    for line in lines {
-        stderr.push_str(&line.unwrap());
-        stderr.push('\n');
-    }
-    let status = child.wait().unwrap();
+    let (status, stderr) = started.finish();
     assert_eq!(status.code(), Some(1), "{stderr}");
     assert!(killed_at.elapsed() < Duration::from_secs(20), "the run waited for an evaluator: {stderr}");
     assert!(stderr.contains("every evaluator process is gone and none could be started again"), "{stderr}");
     assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
     stderr
+}
+
+/// SIGTERM (a Slurm time limit or `scancel`, `timeout`, `kill`) stops a run as Ctrl-C does:
+/// it writes the trials that had finished, exits 130, stops its evaluators and leaves no
+/// shared-memory file. (Before, it ended the learner at once and every finished trial was
+/// lost.)
+#[test]
+fn a_terminated_run_writes_its_finished_trials() {
+    let _starts = starts();
+    let dir = temp("terminated");
+    let exp = experiment(&dir, 1500, 20);
+    let out = dir.join("out");
+    let mut cmd = stepstone();
+    cmd.args(["run", exp.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots", "--workers", "2"]);
+    let started = FirstTrial::wait_for(cmd);
+    let (learner, service) = (started.child.id(), started.service.clone());
+    let evaluators = evaluator_children(learner);
+    // SAFETY: sending a signal to a process id has no memory-safety preconditions.
+    unsafe { libc::kill(learner as i32, libc::SIGTERM) };
+    let (status, stderr) = started.finish();
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("interrupted: "), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_str(&read(&out, "summary.json")).unwrap();
+    let finished = summary["trials_finished"].as_u64().unwrap();
+    assert!((1..40).contains(&finished), "{finished} trials finished: make the run longer");
+    assert_eq!((summary["interrupted"].as_bool(), summary["failure"].as_str()), (Some(true), None));
+    assert!(read(&out, "README.md").contains("(interrupted: only finished trials are kept)"));
+    let rows = read(&out, "curves.csv");
+    let trials: std::collections::BTreeSet<_> =
+        rows.lines().skip(1).map(|row| row.split(',').take(2).collect::<Vec<_>>()).collect();
+    assert_eq!(trials.len() as u64, finished);
+    wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A run that loses its evaluators for good writes the trials that had finished: the same

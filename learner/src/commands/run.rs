@@ -228,8 +228,9 @@ fn draw_plots(
     Ok(files)
 }
 
+/// Ctrl-C (SIGINT), SIGTERM and SIGHUP set `stop`: the trials running stop, the finished ones
+/// are written. A second one ends the process at once.
 pub(crate) fn install_interrupt_handler(stop: Arc<AtomicBool>) {
-    // A second Ctrl-C ends the process at once.
     let _ = ctrlc::set_handler(move || {
         if stop.swap(true, Ordering::SeqCst) {
             std::process::exit(130);
