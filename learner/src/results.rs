@@ -200,7 +200,9 @@ pub struct Summary {
     pub trials_planned: usize,
     pub trials_finished: usize,
     pub interrupted: bool,
-    /// Why the run stopped early when a trial failed (`null` otherwise).
+    /// Why the run stopped early when a trial failed; absent otherwise (so that a complete
+    /// run's summary is the same bytes as before the field existed).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub failure: Option<String>,
     pub results: Vec<SummaryEntry>,
 }

@@ -253,7 +253,7 @@ fn a_terminated_run_writes_its_finished_trials() {
     let summary: serde_json::Value = serde_json::from_str(&read(&out, "summary.json")).unwrap();
     let finished = summary["trials_finished"].as_u64().unwrap();
     assert!((1..40).contains(&finished), "{finished} trials finished: make the run longer");
-    assert_eq!((summary["interrupted"].as_bool(), summary["failure"].as_str()), (Some(true), None));
+    assert_eq!((summary["interrupted"].as_bool(), summary.get("failure")), (Some(true), None));
     assert!(read(&out, "README.md").contains("(interrupted: only finished trials are kept)"));
     let rows = read(&out, "curves.csv");
     let trials: std::collections::BTreeSet<_> =
