@@ -113,22 +113,6 @@ struct Sighting {
     distance: f32,
 }
 
-/// A change to the team, applied to one (POI, state) pair.
-#[derive(Clone, Copy, Debug)]
-enum Change<'a> {
-    None,
-    /// Rover `rover` of type `ty` removed.
-    Remove {
-        rover: u32,
-        ty: usize,
-    },
-    /// `copies[tau]` extra rovers of type `tau` at clamped distance `distance`.
-    Add {
-        copies: &'a [u32],
-        distance: f32,
-    },
-}
-
 /// Reusable state of the fast reward computation. Build once, call [`RewardEngine::score`]
 /// per team; steady state allocates nothing.
 #[derive(Clone, Debug, Default)]
@@ -153,6 +137,11 @@ pub struct RewardEngine {
     /// Per rover: the (POI, state) pairs it observes, ordered by POI, then state.
     sightings: Vec<Vec<Sighting>>,
     scratch_poi: Vec<f32>,
+    /// The current rover's runs of sightings, one per POI it observes: where the run starts
+    /// and ends in its sightings, and (with `Max`) the POI's maximum over the states it leaves
+    /// alone ([`RewardEngine::untouched_max`]), the same for every counterfactual of that
+    /// rover.
+    runs: Vec<(u32, u32, Option<f32>)>,
     composition: Vec<u32>,
     partners: Vec<u32>,
     full: Vec<u32>,
@@ -231,7 +220,8 @@ impl RewardEngine {
                 continue;
             }
             let ty = rover_types[i] as usize;
-            let without = self.counterfactual(i, pois, params, Change::Remove { rover: i as u32, ty });
+            self.runs_of(i, params);
+            let without = self.counterfactual(i, pois, params, &Without { rover: i as u32, ty });
             agent.d = g - without;
             agent.g_computed = 2;
             if kind == RewardKind::Dpp {
@@ -308,7 +298,7 @@ impl RewardEngine {
                 self.sightings[j as usize].push(Sighting { poi: p as u32, state: si as u32, distance });
                 k += 1;
             }
-            self.base_obs[block] = self.observation(block, pois.value[p], params, Change::None);
+            self.base_obs[block] = self.observation(block, pois.value[p], params);
         }
         self.base_best.resize(pois.len(), 0);
         for p in 0..pois.len() {
@@ -320,111 +310,136 @@ impl RewardEngine {
         self.base_poi.iter().sum()
     }
 
-    /// The observation value of one (POI, state) block under `change`.
+    /// The observation value of one (POI, state) block for the real team.
     #[inline]
-    fn observation(&self, block: usize, value: f32, params: &RewardParams, change: Change<'_>) -> f32 {
+    fn observation(&self, block: usize, value: f32, params: &RewardParams) -> f32 {
         let n_types = self.requirements.len();
-        if n_types == 1 {
-            return self.observation_one_type(block, value, params, change);
-        }
+        let needs = &self.requirements[..n_types];
         let counts = &self.count[block * n_types..(block + 1) * n_types];
-        // Every type's requirement first: most changed blocks miss one (a type with too few
-        // observers), and then no distance sum is needed.
-        for (ty, (&need, &count)) in self.requirements.iter().zip(counts).enumerate() {
-            let available = match change {
-                Change::Remove { ty: removed, .. } if removed == ty => count.saturating_sub(1),
-                Change::None | Change::Remove { .. } => count,
-                Change::Add { copies, .. } => count + copies[ty],
-            };
-            if need > 0 && available < need {
-                return 0.0;
-            }
+        if counts.iter().zip(needs).any(|(count, need)| count < need) {
+            return 0.0;
         }
-        let mut sum = 0.0f32;
         let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
-        let rover_slots = &self.top_rover[block * self.slots..(block + 1) * self.slots];
-        for (ty, ((&need, &count), &start)) in self.requirements.iter().zip(counts).zip(&self.slot_start).enumerate() {
-            let (need, count) = (need as usize, count as usize);
-            if need == 0 {
-                continue;
-            }
-            let stored = count.min(need + 1);
-            let distances = &slots[start..start + stored];
-            // (Every type has enough observers: checked above.)
-            sum = match change {
-                Change::Remove { rover, ty: removed_ty } if removed_ty == ty => {
-                    add_nearest_without(sum, distances, &rover_slots[start..start + stored], rover, need)
-                }
-                Change::None | Change::Remove { .. } => add_nearest(sum, distances, need),
-                Change::Add { copies, distance } => {
-                    add_nearest_with_copies(sum, distances, need, copies[ty] as usize, distance)
-                }
-            };
+        let mut sum = 0.0f32;
+        for (&need, &start) in needs.iter().zip(&self.slot_start) {
+            sum = add_nearest(sum, &slots[start..start + need as usize], need as usize);
         }
         block_value(params, self.total_required, value, sum)
     }
 
-    /// [`RewardEngine::observation`] for one rover type (the homogeneous domain): the same
-    /// sums in the same order, without the per-type bookkeeping, which was most of its cost.
-    #[inline]
-    fn observation_one_type(&self, block: usize, value: f32, params: &RewardParams, change: Change<'_>) -> f32 {
-        let need = self.requirements[0] as usize;
-        let count = self.count[block] as usize;
-        let stored = count.min(need + 1);
-        let start = block * self.slots;
-        let distances = &self.top_distance[start..start + stored];
-        let sum = match change {
-            Change::None => {
-                if count < need {
-                    return 0.0;
-                }
-                add_nearest(0.0, distances, need)
-            }
-            Change::Remove { rover, .. } => {
-                if count <= need {
-                    return 0.0;
-                }
-                add_nearest_without(0.0, distances, &self.top_rover[start..start + stored], rover, need)
-            }
-            Change::Add { copies, distance } => {
-                let extra = copies[0] as usize;
-                if count + extra < need {
-                    return 0.0;
-                }
-                add_nearest_with_copies(0.0, distances, need, extra, distance)
-            }
-        };
-        block_value(params, self.total_required, value, sum)
-    }
-
-    /// `G(z')` for the team changed by `change` applied wherever rover `i` observes.
-    fn counterfactual(&mut self, i: usize, pois: PoiView<'_>, params: &RewardParams, change: Change<'_>) -> f32 {
+    /// `G(z')` for the team changed by `change` wherever rover `i` observes (`runs` filled
+    /// for it).
+    fn counterfactual(&mut self, i: usize, pois: PoiView<'_>, params: &RewardParams, change: &impl Changed) -> f32 {
+        let value_of = |engine: &Self, block, value, distance| change.value(engine, block, value, distance, params);
         let n_states = self.n_states;
         let mut scratch = std::mem::take(&mut self.scratch_poi);
         scratch.clear();
         scratch.extend_from_slice(&self.base_poi);
-        for run in self.sightings[i].chunk_by(|a, b| a.poi == b.poi) {
+        let sightings = &self.sightings[i];
+        for &(start, end, untouched) in &self.runs {
+            let run = &sightings[start as usize..end as usize];
             let p = run[0].poi as usize;
-            let base = &self.base_obs[p * n_states..(p + 1) * n_states];
-            let untouched = self.untouched_max(p, base, run, params);
-            scratch[p] = aggregate_replaced(
-                params.time_aggregation,
-                base,
-                untouched,
-                run.len(),
-                |r| run[r].state as usize,
-                |r| {
-                    let change = match change {
-                        Change::Add { copies, .. } => Change::Add { copies, distance: run[r].distance },
-                        other => other,
-                    };
-                    self.observation(p * n_states + run[r].state as usize, pois.value[p], params, change)
-                },
-            );
+            let (first, value) = (p * n_states, pois.value[p]);
+            scratch[p] = match untouched {
+                // With `Max`: the replaced values folded onto the others' maximum (`max` is
+                // exact, so the order changes no bit), by comparisons (see `max_outside`).
+                Some(mut m) => {
+                    for seen in run {
+                        let v = value_of(self, first + seen.state as usize, value, seen.distance);
+                        if v > m {
+                            m = v;
+                        }
+                    }
+                    m
+                }
+                None => aggregate_replaced(
+                    params.time_aggregation,
+                    &self.base_obs[first..first + n_states],
+                    None,
+                    run.len(),
+                    |r| run[r].state as usize,
+                    |r| value_of(self, first + run[r].state as usize, value, run[r].distance),
+                ),
+            };
         }
         let total = scratch.iter().sum();
         self.scratch_poi = scratch;
         total
+    }
+
+    /// [`RewardEngine::observation`] with rover `rover`, of type `removed`, taken out (it
+    /// observes `block`): the same sums, specialised.
+    #[inline(always)]
+    fn observation_without(&self, block: usize, value: f32, params: &RewardParams, rover: u32, removed: usize) -> f32 {
+        let n_types = self.requirements.len();
+        let needs = &self.requirements[..n_types];
+        let counts = &self.count[block * n_types..(block + 1) * n_types];
+        for ty in 0..n_types {
+            let available = if ty == removed { counts[ty].saturating_sub(1) } else { counts[ty] };
+            if available < needs[ty] {
+                return 0.0;
+            }
+        }
+        let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
+        let rover_slots = &self.top_rover[block * self.slots..(block + 1) * self.slots];
+        let mut sum = 0.0f32;
+        for ty in 0..n_types {
+            let (need, start) = (needs[ty] as usize, self.slot_start[ty]);
+            if need == 0 {
+                continue;
+            }
+            let stored = (counts[ty] as usize).min(need + 1);
+            let distances = &slots[start..start + stored];
+            sum = if ty == removed {
+                add_nearest_without(sum, distances, &rover_slots[start..start + stored], rover, need)
+            } else {
+                add_nearest(sum, distances, need)
+            };
+        }
+        block_value(params, self.total_required, value, sum)
+    }
+
+    /// [`RewardEngine::observation`] with `copies[tau]` extra rovers of each type `tau` at
+    /// clamped distance `distance`: the same sums, specialised.
+    #[inline(always)]
+    fn observation_with(&self, block: usize, value: f32, params: &RewardParams, copies: &[u32], distance: f32) -> f32 {
+        let n_types = self.requirements.len();
+        let needs = &self.requirements[..n_types];
+        let copies = &copies[..n_types];
+        let counts = &self.count[block * n_types..(block + 1) * n_types];
+        // Every type's requirement first: most changed blocks miss one (a type with too few
+        // observers), and then no distance sum is needed.
+        for ty in 0..n_types {
+            if counts[ty] + copies[ty] < needs[ty] {
+                return 0.0;
+            }
+        }
+        let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
+        let mut sum = 0.0f32;
+        for ty in 0..n_types {
+            let (need, start) = (needs[ty] as usize, self.slot_start[ty]);
+            if need == 0 {
+                continue;
+            }
+            let stored = (counts[ty] as usize).min(need + 1);
+            sum = add_nearest_with_copies(sum, &slots[start..start + stored], need, copies[ty] as usize, distance);
+        }
+        block_value(params, self.total_required, value, sum)
+    }
+
+    /// Fills `runs` for rover `i`, before its counterfactuals.
+    fn runs_of(&mut self, i: usize, params: &RewardParams) {
+        let mut runs = std::mem::take(&mut self.runs);
+        runs.clear();
+        let mut start = 0;
+        for run in self.sightings[i].chunk_by(|a, b| a.poi == b.poi) {
+            let p = run[0].poi as usize;
+            let base = &self.base_obs[p * self.n_states..(p + 1) * self.n_states];
+            let end = start + run.len() as u32;
+            runs.push((start, end, self.untouched_max(p, base, run, params)));
+            start = end;
+        }
+        self.runs = runs;
     }
 
     /// With `Max`, the maximum of POI `p`'s real values (`base`, per counted state) over the
@@ -501,7 +516,7 @@ impl RewardEngine {
         let value = match hit {
             Some(k) => self.cache_values[k],
             None => {
-                let value = self.counterfactual(i, pois, params, Change::Add { copies: &capped, distance: 0.0 });
+                let value = self.counterfactual(i, pois, params, &With { copies: &capped });
                 self.cache_keys.extend_from_slice(&capped);
                 self.cache_values.push(value);
                 value
@@ -509,6 +524,40 @@ impl RewardEngine {
         };
         self.capped = capped;
         value
+    }
+}
+
+/// A change to the team at the (POI, state) blocks one rover observes, for
+/// [`RewardEngine::counterfactual`]: a type per change, so that each is compiled into its
+/// loop (a closure was not inlined).
+trait Changed {
+    /// The changed observation value of `block`, of POI value `value`, where the rover
+    /// stands at clamped distance `distance`.
+    fn value(&self, engine: &RewardEngine, block: usize, value: f32, distance: f32, params: &RewardParams) -> f32;
+}
+
+/// Rover `rover`, of type `ty`, removed (D).
+struct Without {
+    rover: u32,
+    ty: usize,
+}
+
+impl Changed for Without {
+    #[inline(always)]
+    fn value(&self, engine: &RewardEngine, block: usize, value: f32, _: f32, params: &RewardParams) -> f32 {
+        engine.observation_without(block, value, params, self.rover, self.ty)
+    }
+}
+
+/// `copies[tau]` copies of each type `tau` added at the rover's position (D++).
+struct With<'a> {
+    copies: &'a [u32],
+}
+
+impl Changed for With<'_> {
+    #[inline(always)]
+    fn value(&self, engine: &RewardEngine, block: usize, value: f32, distance: f32, params: &RewardParams) -> f32 {
+        engine.observation_with(block, value, params, self.copies, distance)
     }
 }
 
@@ -615,7 +664,8 @@ fn aggregate_replaced(
     mut value_at: impl FnMut(usize) -> f32,
 ) -> f32 {
     if let Some(untouched) = untouched {
-        return (0..len).map(value_at).fold(untouched, f32::max);
+        // Comparisons, not `f32::max` (see `max_outside`); the values are never NaN or -0.
+        return (0..len).map(value_at).fold(untouched, |m, v| if v > m { v } else { m });
     }
     let mut next = 0;
     let values = base.iter().enumerate().map(|(si, &b)| {
