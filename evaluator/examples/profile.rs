@@ -1,6 +1,6 @@
 //! A fixed amount of work for instruction-count profiling: `batches` batches of 30 random
 //! teams of the standard setting (12 rovers, 10 POIs, coupling 3; or, with `heterogeneous`,
-//! the fig5.9 setting), one reward kind, one kernel; weights spread uniformly in about
+//! the fig5.9 setting, with `mixed` the fig5.7 one), one reward kind, one kernel; weights spread uniformly in about
 //! `[-2, 2]`, or with `normal` drawn `N(0, 1)` as `stepstone bench` draws them (rovers then
 //! stay closer together: more observers per POI). Counts, unlike times, repeat on a noisy
 //! machine:
@@ -30,14 +30,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let batches: usize = args.get(2).map_or(Ok(100), |b| b.parse())?;
     // Then any of: `heterogeneous`, the fig5.9 setting (9 rovers of 3 types, 15 POIs,
-    // requirements [1, 1, 3]), which takes the reward engine's general path; `normal`.
+    // requirements [1, 1, 3]), which takes the reward engine's general path; `mixed`, the
+    // fig5.7 setting (the same with requirements [1, 1, 1]); `normal`.
     let mut text = "rovers = [12]\npois = 10\ncoupling = 3";
     let mut normal = false;
     for word in args.iter().skip(3) {
         match word.as_str() {
             "heterogeneous" => text = "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 3]",
+            // The fig5.7 setting: one observer of each type.
+            "mixed" => text = "rovers = [3, 3, 3]\npois = 15\nrequirements = [1, 1, 1]",
             "normal" => normal = true,
-            other => return Err(format!("unknown option {other:?} (heterogeneous, normal)").into()),
+            other => return Err(format!("unknown option {other:?} (heterogeneous, mixed, normal)").into()),
         }
     }
     let domain = Domain::from_toml(text)?;

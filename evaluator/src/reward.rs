@@ -211,7 +211,7 @@ impl RewardEngine {
         if !self.general_only && one_type::OneType::handles(params) {
             return self.one.score(pois, n_counted, observed, n, params, kind, out);
         }
-        let g = self.build(pois, n_counted, observed, rover_types, params);
+        let g = self.build(pois, n_counted, observed, rover_types, params, kind != RewardKind::G);
         for (i, agent) in out.iter_mut().enumerate() {
             *agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
             if kind == RewardKind::G || self.sightings[i].is_empty() {
@@ -235,7 +235,8 @@ impl RewardEngine {
         g
     }
 
-    /// Builds the observer lists and returns `G(z)`.
+    /// Builds the observer lists (and, with `sightings`, every rover's list of what it
+    /// observes, which only counterfactuals read) and returns `G(z)`.
     fn build(
         &mut self,
         pois: PoiView<'_>,
@@ -243,6 +244,7 @@ impl RewardEngine {
         observed: &[Observed],
         rover_types: &[u8],
         params: &RewardParams,
+        sightings: bool,
     ) -> f32 {
         let n = rover_types.len();
         let n_types = params.n_types();
@@ -276,26 +278,32 @@ impl RewardEngine {
         for &ty in rover_types {
             self.composition[ty as usize] += 1;
         }
+        let d_min = params.min_distance;
         let mut k = 0;
         while k < observed.len() {
             let (p, si) = (observed[k].poi as usize, observed[k].state as usize);
             let block = p * n_states + si;
+            let counts = &mut self.count[block * n_types..(block + 1) * n_types];
+            let top_distance = &mut self.top_distance[block * slots..(block + 1) * slots];
+            let top_rover = &mut self.top_rover[block * slots..(block + 1) * slots];
             while k < observed.len() && observed[k].poi as usize == p && observed[k].state as usize == si {
                 let Observed { rover: j, distance, .. } = observed[k];
-                let distance = distance.max(params.min_distance);
+                // A comparison, not `f32::max` (see `max_outside`): distances are never NaN.
+                let distance = if distance > d_min { distance } else { d_min };
                 let ty = rover_types[j as usize] as usize;
-                let counted = &mut self.count[block * n_types + ty];
-                let len = (*counted as usize).min(self.requirements[ty] as usize + 1);
-                *counted += 1;
-                let start = block * slots + self.slot_start[ty];
+                let (start, room) = (self.slot_start[ty], self.requirements[ty] as usize + 1);
+                let len = (counts[ty] as usize).min(room);
+                counts[ty] += 1;
                 insert_sorted(
-                    &mut self.top_distance[start..start + self.requirements[ty] as usize + 1],
-                    &mut self.top_rover[start..start + self.requirements[ty] as usize + 1],
+                    &mut top_distance[start..start + room],
+                    &mut top_rover[start..start + room],
                     len,
                     distance,
                     j,
                 );
-                self.sightings[j as usize].push(Sighting { poi: p as u32, state: si as u32, distance });
+                if sightings {
+                    self.sightings[j as usize].push(Sighting { poi: p as u32, state: si as u32, distance });
+                }
                 k += 1;
             }
             self.base_obs[block] = self.observation(block, pois.value[p], params);
