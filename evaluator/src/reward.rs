@@ -154,7 +154,8 @@ pub struct RewardEngine {
     total_required: f32,
     /// The one-type (homogeneous) path.
     one: one_type::OneType,
-    /// Never take the one-type path (tests check that both paths give the same bits).
+    /// Never take the one-type path, nor a constant number of types (tests check that the
+    /// paths give the same bits).
     general_only: bool,
 }
 
@@ -163,8 +164,9 @@ impl RewardEngine {
         RewardEngine::default()
     }
 
-    /// An engine that always takes the general (any number of types) path: the same bits,
-    /// slower. For tests of the one-type path.
+    /// An engine that always takes the general path, for any number of types (not the
+    /// one-type path, nor the one for a constant number of types): the same bits, slower.
+    /// For tests of the faster paths.
     #[doc(hidden)]
     pub fn general_only() -> RewardEngine {
         RewardEngine { general_only: true, ..RewardEngine::default() }
@@ -212,6 +214,28 @@ impl RewardEngine {
             return self.one.score(pois, n_counted, observed, n, params, kind, out);
         }
         let g = self.build(pois, n_counted, observed, rover_types, params, kind != RewardKind::G);
+        // The rewards with the number of types a constant where it is small (the loops over
+        // types unrolled, their bounds checks gone); 0 stands for any number.
+        match if self.general_only { 0 } else { params.n_types() } {
+            2 => self.rewards::<2>(g, pois, rover_types, params, kind, out),
+            3 => self.rewards::<3>(g, pois, rover_types, params, kind, out),
+            4 => self.rewards::<4>(g, pois, rover_types, params, kind, out),
+            _ => self.rewards::<0>(g, pois, rover_types, params, kind, out),
+        }
+        g
+    }
+
+    /// Every rover's D and D++ (as `kind` asks) once the observer lists are built, for `T`
+    /// rover types (0: any number).
+    fn rewards<const T: usize>(
+        &mut self,
+        g: f32,
+        pois: PoiView<'_>,
+        rover_types: &[u8],
+        params: &RewardParams,
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) {
         for (i, agent) in out.iter_mut().enumerate() {
             *agent = AgentOutcome { g, g_calls: kind.logical_g_calls(0), g_computed: 1, ..AgentOutcome::default() };
             if kind == RewardKind::G || self.sightings[i].is_empty() {
@@ -221,18 +245,17 @@ impl RewardEngine {
             }
             let ty = rover_types[i] as usize;
             self.runs_of(i, params);
-            let without = self.counterfactual(i, pois, params, &Without { rover: i as u32, ty });
+            let without = self.counterfactual(i, pois, params, &Without::<T> { rover: i as u32, ty });
             agent.d = g - without;
             agent.g_computed = 2;
             if kind == RewardKind::Dpp {
-                let (dpp, c, computed) = self.dpp(i, ty, g, agent.d, pois, params);
+                let (dpp, c, computed) = self.dpp::<T>(i, ty, g, agent.d, pois, params);
                 agent.dpp = dpp;
                 agent.c = c;
                 agent.g_calls = kind.logical_g_calls(c);
                 agent.g_computed += computed;
             }
         }
-        g
     }
 
     /// Builds the observer lists (and, with `sightings`, every rover's list of what it
@@ -378,8 +401,16 @@ impl RewardEngine {
     /// [`RewardEngine::observation`] with rover `rover`, of type `removed`, taken out (it
     /// observes `block`): the same sums, specialised.
     #[inline(always)]
-    fn observation_without(&self, block: usize, value: f32, params: &RewardParams, rover: u32, removed: usize) -> f32 {
-        let n_types = self.requirements.len();
+    fn observation_without<const T: usize>(
+        &self,
+        block: usize,
+        value: f32,
+        params: &RewardParams,
+        rover: u32,
+        removed: usize,
+    ) -> f32 {
+        let n_types = if T == 0 { self.requirements.len() } else { T };
+        let slot_start = &self.slot_start[..n_types];
         let needs = &self.requirements[..n_types];
         let counts = &self.count[block * n_types..(block + 1) * n_types];
         for ty in 0..n_types {
@@ -392,7 +423,7 @@ impl RewardEngine {
         let rover_slots = &self.top_rover[block * self.slots..(block + 1) * self.slots];
         let mut sum = 0.0f32;
         for ty in 0..n_types {
-            let (need, start) = (needs[ty] as usize, self.slot_start[ty]);
+            let (need, start) = (needs[ty] as usize, slot_start[ty]);
             if need == 0 {
                 continue;
             }
@@ -410,8 +441,16 @@ impl RewardEngine {
     /// [`RewardEngine::observation`] with `copies[tau]` extra rovers of each type `tau` at
     /// clamped distance `distance`: the same sums, specialised.
     #[inline(always)]
-    fn observation_with(&self, block: usize, value: f32, params: &RewardParams, copies: &[u32], distance: f32) -> f32 {
-        let n_types = self.requirements.len();
+    fn observation_with<const T: usize>(
+        &self,
+        block: usize,
+        value: f32,
+        params: &RewardParams,
+        copies: &[u32],
+        distance: f32,
+    ) -> f32 {
+        let n_types = if T == 0 { self.requirements.len() } else { T };
+        let slot_start = &self.slot_start[..n_types];
         let needs = &self.requirements[..n_types];
         let copies = &copies[..n_types];
         let counts = &self.count[block * n_types..(block + 1) * n_types];
@@ -425,7 +464,7 @@ impl RewardEngine {
         let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
         let mut sum = 0.0f32;
         for ty in 0..n_types {
-            let (need, start) = (needs[ty] as usize, self.slot_start[ty]);
+            let (need, start) = (needs[ty] as usize, slot_start[ty]);
             if need == 0 {
                 continue;
             }
@@ -464,7 +503,7 @@ impl RewardEngine {
     }
 
     /// Algorithm 3 (one type) or 4 (several) for rover `i`: `(reward, c_i, G computed)`.
-    fn dpp(
+    fn dpp<const T: usize>(
         &mut self,
         i: usize,
         ty: usize,
@@ -488,7 +527,7 @@ impl RewardEngine {
         let mut full = std::mem::take(&mut self.full);
         full.clear();
         full.extend(self.composition.iter().enumerate().map(|(tau, &have)| have - (tau == ty) as u32));
-        let full_value = (self.with_partners(i, &full, pois, params) - g) / (n_rovers - 1) as f32;
+        let full_value = (self.with_partners::<T>(i, &full, pois, params) - g) / (n_rovers - 1) as f32;
         self.full = full;
         if full_value <= d {
             return (d, 0, self.cache_values.len() as u32);
@@ -501,7 +540,7 @@ impl RewardEngine {
             for tau in 0..n_types {
                 partners[tau] += 1;
                 c += 1;
-                let value = (self.with_partners(i, &partners, pois, params) - g) / c as f32;
+                let value = (self.with_partners::<T>(i, &partners, pois, params) - g) / c as f32;
                 if value > d {
                     break 'sweep value;
                 }
@@ -515,7 +554,13 @@ impl RewardEngine {
     }
 
     /// `G(z_+partners,i)`, computed once per distinct saturated partner vector.
-    fn with_partners(&mut self, i: usize, partners: &[u32], pois: PoiView<'_>, params: &RewardParams) -> f32 {
+    fn with_partners<const T: usize>(
+        &mut self,
+        i: usize,
+        partners: &[u32],
+        pois: PoiView<'_>,
+        params: &RewardParams,
+    ) -> f32 {
         let n_types = partners.len();
         let mut capped = std::mem::take(&mut self.capped);
         capped.clear();
@@ -524,7 +569,7 @@ impl RewardEngine {
         let value = match hit {
             Some(k) => self.cache_values[k],
             None => {
-                let value = self.counterfactual(i, pois, params, &With { copies: &capped });
+                let value = self.counterfactual(i, pois, params, &With::<T> { copies: &capped });
                 self.cache_keys.extend_from_slice(&capped);
                 self.cache_values.push(value);
                 value
@@ -544,28 +589,29 @@ trait Changed {
     fn value(&self, engine: &RewardEngine, block: usize, value: f32, distance: f32, params: &RewardParams) -> f32;
 }
 
-/// Rover `rover`, of type `ty`, removed (D).
-struct Without {
+/// Rover `rover`, of type `ty`, removed (D), among `T` types (0: any number).
+struct Without<const T: usize> {
     rover: u32,
     ty: usize,
 }
 
-impl Changed for Without {
+impl<const T: usize> Changed for Without<T> {
     #[inline(always)]
     fn value(&self, engine: &RewardEngine, block: usize, value: f32, _: f32, params: &RewardParams) -> f32 {
-        engine.observation_without(block, value, params, self.rover, self.ty)
+        engine.observation_without::<T>(block, value, params, self.rover, self.ty)
     }
 }
 
-/// `copies[tau]` copies of each type `tau` added at the rover's position (D++).
-struct With<'a> {
+/// `copies[tau]` copies of each type `tau` added at the rover's position (D++), among `T`
+/// types (0: any number).
+struct With<'a, const T: usize> {
     copies: &'a [u32],
 }
 
-impl Changed for With<'_> {
+impl<const T: usize> Changed for With<'_, T> {
     #[inline(always)]
     fn value(&self, engine: &RewardEngine, block: usize, value: f32, distance: f32, params: &RewardParams) -> f32 {
-        engine.observation_with(block, value, params, self.copies, distance)
+        engine.observation_with::<T>(block, value, params, self.copies, distance)
     }
 }
 

@@ -10,7 +10,7 @@ use stepstone_shared::{DistanceAggregation, RewardKind, RewardParams, TimeAggreg
 /// point, distances under `d_min` and distances exactly at the radius come up often (and are
 /// computed exactly in both `f32` and `f64`).
 fn case() -> impl Strategy<Value = Case> {
-    (1usize..=3, 1usize..=9, 1usize..=6, 1usize..=5, any::<bool>()).prop_flat_map(
+    (1usize..=4, 1usize..=9, 1usize..=6, 1usize..=5, any::<bool>()).prop_flat_map(
         |(n_types, n, n_pois, n_states, snap)| {
             let coord = move || (0.0f32..12.0).prop_map(move |v| if snap { (v * 2.0).round() / 2.0 } else { v });
             (
@@ -95,7 +95,8 @@ fn assert_matches_reference(case: &Case) -> Result<(), TestCaseError> {
         }
         prop_assert_eq!(f.g_calls, f.c + 3);
     }
-    // The one-type path and the general path give the same bits, G computations included.
+    // The one-type path (one type) or the path for a constant number of types (2 to 4) and
+    // the general path give the same bits, G computations included.
     assert_paths_agree(case, &[RewardKind::D, RewardKind::Dpp])?;
     // Asking for less gives the same numbers for what was asked.
     let (_, only_d) = case.fast(RewardKind::D);
