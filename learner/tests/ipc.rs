@@ -264,6 +264,34 @@ fn a_terminated_run_writes_its_finished_trials() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A run started with SIGHUP ignored (`nohup`) keeps it ignored: a closed terminal does not
+/// stop it.
+#[test]
+fn a_run_started_under_nohup_ignores_sighup() {
+    use std::os::unix::process::CommandExt;
+    let _starts = starts();
+    let dir = temp("nohup");
+    let exp = experiment(&dir, 300, 4);
+    let out = dir.join("out");
+    let mut cmd = stepstone();
+    cmd.args(["run", exp.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots", "--workers", "2"]);
+    // SAFETY: the closure only calls `signal`, which is async-signal-safe.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::signal(libc::SIGHUP, libc::SIG_IGN);
+            Ok(())
+        })
+    };
+    let started = FirstTrial::wait_for(cmd);
+    // SAFETY: sending a signal to a process id has no memory-safety preconditions.
+    unsafe { libc::kill(started.child.id() as i32, libc::SIGHUP) };
+    let (status, stderr) = started.finish();
+    assert!(status.success(), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_str(&read(&out, "summary.json")).unwrap();
+    assert_eq!((summary["trials_finished"].as_u64(), summary["interrupted"].as_bool()), (Some(8), Some(false)));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A run that loses its evaluators for good writes the trials that had finished: the same
 /// rows an undisturbed run writes for them, with the failure in its README and summary.
 #[test]

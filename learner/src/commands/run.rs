@@ -229,13 +229,34 @@ fn draw_plots(
 }
 
 /// Ctrl-C (SIGINT), SIGTERM and SIGHUP set `stop`: the trials running stop, the finished ones
-/// are written. A second one ends the process at once.
+/// are written. A second one ends the process at once. A signal this process was started
+/// ignoring stays ignored: `nohup` (SIGHUP), a shell's background job (SIGINT).
 pub(crate) fn install_interrupt_handler(stop: Arc<AtomicBool>) {
+    let ignored = ignored_signals();
     let _ = ctrlc::set_handler(move || {
         if stop.swap(true, Ordering::SeqCst) {
             std::process::exit(130);
         }
     });
+    for signal in ignored {
+        // SAFETY: setting a signal's disposition to "ignore" has no memory-safety
+        // preconditions.
+        unsafe { libc::signal(signal, libc::SIG_IGN) };
+    }
+}
+
+/// Of the signals [`install_interrupt_handler`] handles, those ignored now.
+fn ignored_signals() -> Vec<libc::c_int> {
+    [libc::SIGINT, libc::SIGTERM, libc::SIGHUP]
+        .into_iter()
+        .filter(|&signal| {
+            // SAFETY: `sigaction` with a null new action only reads the current one into
+            // `old`, a valid out-pointer; all zeros is a valid `sigaction` value.
+            let mut old: libc::sigaction = unsafe { std::mem::zeroed() };
+            let rc = unsafe { libc::sigaction(signal, std::ptr::null(), &mut old) };
+            rc == 0 && old.sa_sigaction == libc::SIG_IGN
+        })
+        .collect()
 }
 
 /// Progress: a bar when stderr is a terminal, plain lines otherwise.
