@@ -361,7 +361,6 @@ impl RewardEngine {
     /// `G(z')` for the team changed by `change` wherever rover `i` observes (`runs` filled
     /// for it).
     fn counterfactual(&mut self, i: usize, pois: PoiView<'_>, params: &RewardParams, change: &impl Changed) -> f32 {
-        let value_of = |engine: &Self, block, value, distance| change.value(engine, block, value, distance, params);
         let n_states = self.n_states;
         let mut scratch = std::mem::take(&mut self.scratch_poi);
         scratch.clear();
@@ -376,7 +375,7 @@ impl RewardEngine {
                 // exact, so the order changes no bit), by comparisons (see `max_outside`).
                 Some(mut m) => {
                     for seen in run {
-                        let v = value_of(self, first + seen.state as usize, value, seen.distance);
+                        let v = change.value(self, first + seen.state as usize, value, seen.distance, params);
                         if v > m {
                             m = v;
                         }
@@ -386,10 +385,9 @@ impl RewardEngine {
                 None => aggregate_replaced(
                     params.time_aggregation,
                     &self.base_obs[first..first + n_states],
-                    None,
                     run.len(),
                     |r| run[r].state as usize,
-                    |r| value_of(self, first + run[r].state as usize, value, run[r].distance),
+                    |r| change.value(self, first + run[r].state as usize, value, run[r].distance, params),
                 ),
             };
         }
@@ -705,22 +703,16 @@ fn max_outside(base: &[f32], states: impl Iterator<Item = usize>) -> f32 {
 
 /// One POI's time aggregate with `len` of its states, `state_at(r)` ascending for
 /// `r = 0..len`, taking `value_at(r)` and the others their real values `base`; each
-/// `value_at(r)` is asked once. With `Max` and `untouched` (the maximum over the other
-/// states), a fold of the replaced values onto it: `max` is exact, so the order does not
-/// change a bit.
+/// `value_at(r)` is asked once. (With `Max` both reward paths fold the replaced values onto
+/// the maximum over the other states instead: `max` is exact, so the order changes no bit.)
 #[inline]
 fn aggregate_replaced(
     aggregation: TimeAggregation,
     base: &[f32],
-    untouched: Option<f32>,
     len: usize,
     state_at: impl Fn(usize) -> usize,
     mut value_at: impl FnMut(usize) -> f32,
 ) -> f32 {
-    if let Some(untouched) = untouched {
-        // Comparisons, not `f32::max` (see `max_outside`); the values are never NaN or -0.
-        return (0..len).map(value_at).fold(untouched, |m, v| if v > m { v } else { m });
-    }
     let mut next = 0;
     let values = base.iter().enumerate().map(|(si, &b)| {
         if next < len && state_at(next) == si {

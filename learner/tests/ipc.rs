@@ -162,6 +162,12 @@ fn an_evaluator_killed_mid_run_loses_nothing() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The trial a `curves.csv` row belongs to: its `reward` and `trial` fields.
+fn trial_of(row: &str) -> (&str, &str) {
+    let mut fields = row.split(',');
+    (fields.next().unwrap(), fields.next().unwrap())
+}
+
 /// A started `stepstone` command (a run or a sweep), once its first trial is done: the child,
 /// what it wrote to stderr so far, the rest of its stderr to come, and its service.
 struct FirstTrial {
@@ -256,8 +262,7 @@ fn a_terminated_run_writes_its_finished_trials() {
     assert_eq!((summary["interrupted"].as_bool(), summary.get("failure")), (Some(true), None));
     assert!(read(&out, "README.md").contains("(interrupted: only finished trials are kept)"));
     let rows = read(&out, "curves.csv");
-    let trials: std::collections::BTreeSet<_> =
-        rows.lines().skip(1).map(|row| row.split(',').take(2).collect::<Vec<_>>()).collect();
+    let trials: std::collections::BTreeSet<_> = rows.lines().skip(1).map(trial_of).collect();
     assert_eq!(trials.len() as u64, finished);
     wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
     assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
@@ -314,22 +319,12 @@ fn a_run_that_loses_its_evaluators_for_good_keeps_its_finished_trials() {
     // The finished trials' rows, exactly as the undisturbed run wrote them.
     let all = read(&quiet, "curves.csv");
     let kept = read(&failed, "curves.csv");
-    let trials: std::collections::BTreeSet<(&str, &str)> = kept
-        .lines()
-        .skip(1)
-        .map(|row| {
-            let mut fields = row.split(',');
-            (fields.next().unwrap(), fields.next().unwrap())
-        })
-        .collect();
+    let trials: std::collections::BTreeSet<_> = kept.lines().skip(1).map(trial_of).collect();
     assert_eq!(trials.len() as u64, finished);
     let expected: Vec<&str> = all
         .lines()
         .enumerate()
-        .filter(|&(i, row)| {
-            let mut fields = row.split(',');
-            i == 0 || trials.contains(&(fields.next().unwrap(), fields.next().unwrap()))
-        })
+        .filter(|&(i, row)| i == 0 || trials.contains(&trial_of(row)))
         .map(|(_, row)| row)
         .collect();
     assert_eq!(kept.lines().collect::<Vec<_>>(), expected);

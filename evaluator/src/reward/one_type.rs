@@ -379,7 +379,6 @@ impl OneType {
                     poi_values[v * n_pois + p] = aggregate_replaced(
                         params.time_aggregation,
                         base,
-                        None,
                         run.len(),
                         |r| state_of(&run[r]),
                         |r| run_values[r * variants + v],
