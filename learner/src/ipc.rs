@@ -16,9 +16,10 @@
 //! undisturbed one: evaluation is a pure function of (world, weights, failures, kind).
 
 use std::collections::{BTreeMap, HashMap};
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -74,6 +75,11 @@ pub struct PoolOptions {
     pub attach_timeout: Duration,
     /// The nice value of the spawned evaluators (see [`SPAWNED_NICE`]).
     pub nice: u8,
+    /// The run's stop flag (raised by Ctrl-C, SIGTERM or SIGHUP, or by a failed trial). Once it
+    /// is raised an evaluator that exits is not replaced, and a batch with no evaluator left
+    /// fails at once: the trials running stop at their next step anyway. (A Slurm `scancel`
+    /// signals every process of the job, the evaluators too.)
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 impl PoolOptions {
@@ -88,7 +94,12 @@ impl PoolOptions {
             sizing: DEFAULT_SIZING,
             attach_timeout: Duration::from_secs(30),
             nice: SPAWNED_NICE,
+            stop: None,
         }
+    }
+
+    fn stopping(&self) -> bool {
+        self.stop.as_ref().is_some_and(|stop| stop.load(Ordering::Relaxed))
     }
 }
 
@@ -328,7 +339,12 @@ fn spawn(shared_options: &PoolOptions, names: &ServiceNames, core: Option<usize>
         .arg(s.max_result_outcomes.to_string())
         .arg("--nice")
         .arg(shared_options.nice.to_string())
-        .stdin(Stdio::null());
+        .stdin(Stdio::null())
+        // A process group of its own: a terminal's Ctrl-C (or `timeout`'s signal) reaches the
+        // process group in the foreground, and the evaluators would exit with the learner still
+        // running its last steps. The learner stops them itself; one whose learner is gone
+        // exits within a second anyway (`--parent`).
+        .process_group(0);
     if let Some(core) = core {
         cmd.arg("--core").arg(core.to_string());
     }
@@ -651,7 +667,7 @@ fn check_liveness(shared: &Shared) {
         lose_evaluator(&mut state, pid);
         state.children.retain(|(c, _)| c.id() != pid);
         changed = true;
-        if shared.options.respawn && !state.shutting_down {
+        if shared.options.respawn && !state.shutting_down && !shared.options.stopping() {
             log_line(&format!("stepstone: evaluator {pid} exited ({status}); starting another"));
             match spawn(&shared.options, &shared.names, core) {
                 Ok(child) => {
@@ -798,11 +814,13 @@ impl PoolSession {
                     attached.load += 1;
                     break (pid, Arc::clone(&attached.outbox), id, start);
                 }
-                if state.evaluators.is_empty()
-                    && state.children.is_empty()
-                    && let Some(e) = &state.respawn_failure
-                {
-                    bail!("every evaluator process is gone and none could be started again: {e}");
+                if state.evaluators.is_empty() && state.children.is_empty() {
+                    if let Some(e) = &state.respawn_failure {
+                        bail!("every evaluator process is gone and none could be started again: {e}");
+                    }
+                    if shared.options.stopping() {
+                        bail!("the run is stopping and no evaluator process is left");
+                    }
                 }
                 if Instant::now() >= deadline {
                     bail!(

@@ -123,8 +123,23 @@ impl Recorder {
     }
 }
 
-/// Runs one trial; `None` when `stop` was raised before it finished.
+/// Runs one trial; `None` when `stop` was raised before it finished. A trial that fails once
+/// `stop` is raised did not finish either: it is `None`, not an error of its own (its
+/// evaluators may have been stopped with the run: a Slurm `scancel` signals them too; or
+/// another trial's failure raised `stop`, and that one is reported).
 pub fn run_unit(
+    experiment: &Experiment,
+    unit: Unit,
+    backend: &dyn Backend,
+    stop: &AtomicBool,
+) -> anyhow::Result<Option<TrialRecord>> {
+    match run_unit_until(experiment, unit, backend, stop) {
+        Err(_) if stop.load(Ordering::Relaxed) => Ok(None),
+        result => result,
+    }
+}
+
+fn run_unit_until(
     experiment: &Experiment,
     unit: Unit,
     backend: &dyn Backend,

@@ -51,10 +51,12 @@ fn rover_coupling_3_dpp_beats_g_after_a_few_hundred_generations() {
     assert!(dpp > 1.1 * g, "G {g}, D++ {dpp}");
 }
 
-/// In-process evaluation whose sessions after the first `good` fail to open.
+/// In-process evaluation whose sessions after the first `good` fail to open; raising `stop`
+/// first when it is given (as a run's evaluators that were stopped with it).
 struct FailsAfter {
     good: usize,
     opened: std::sync::atomic::AtomicUsize,
+    stop: Option<std::sync::Arc<AtomicBool>>,
 }
 
 impl stepstone::eval::Backend for FailsAfter {
@@ -64,6 +66,9 @@ impl stepstone::eval::Backend for FailsAfter {
         world_seed: u64,
     ) -> anyhow::Result<Box<dyn stepstone::eval::Session>> {
         if self.opened.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= self.good {
+            if let Some(stop) = &self.stop {
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
             anyhow::bail!("no evaluator for this trial");
         }
         InProcess::new().open(domain, world_seed)
@@ -81,7 +86,7 @@ fn a_failed_trial_keeps_the_finished_ones() {
     let text = "name = \"f\"\ntrials = 3\nseed = 5\nrewards = [\"G\", \"Dpp\"]\n[rover.learner]\ngenerations = 20\npool_size = 4\n[rover.domain]\nrovers = [4]\npois = 4\ncoupling = 2";
     let whole = run(text, 1);
     let e = Experiment::parse(text, &Overrides::default()).unwrap();
-    let backend = FailsAfter { good: 2, opened: Default::default() };
+    let backend = FailsAfter { good: 2, opened: Default::default(), stop: None };
     let outcome = runner::run(&e, &backend, 1, &AtomicBool::new(false), &|_, _, _| {}).unwrap();
     assert_eq!(outcome.failure.as_deref(), Some("no evaluator for this trial"));
     assert!(outcome.interrupted);
@@ -90,6 +95,21 @@ fn a_failed_trial_keeps_the_finished_ones() {
         let same = whole.records.iter().find(|r| r.unit == record.unit).unwrap();
         assert_eq!(record.points, same.points);
     }
+}
+
+/// A trial that fails once the run is stopping (its evaluators stopped with it, as a Slurm
+/// `scancel` signals them all) is a trial that did not finish: the run is interrupted, not
+/// failed, and keeps the trials that finished.
+#[test]
+fn a_trial_that_fails_once_the_run_is_stopping_is_not_a_failure() {
+    let text = "name = \"f\"\ntrials = 3\nseed = 5\nrewards = [\"G\", \"Dpp\"]\n[rover.learner]\ngenerations = 20\npool_size = 4\n[rover.domain]\nrovers = [4]\npois = 4\ncoupling = 2";
+    let e = Experiment::parse(text, &Overrides::default()).unwrap();
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let backend = FailsAfter { good: 2, opened: Default::default(), stop: Some(std::sync::Arc::clone(&stop)) };
+    let outcome = runner::run(&e, &backend, 1, &stop, &|_, _, _| {}).unwrap();
+    assert_eq!(outcome.failure, None);
+    assert!(outcome.interrupted);
+    assert_eq!((outcome.records.len(), outcome.planned), (2, 6));
 }
 
 fn stepstone(args: &[&str]) -> std::process::Output {

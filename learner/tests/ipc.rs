@@ -178,7 +178,12 @@ struct FirstTrial {
 }
 
 impl FirstTrial {
-    fn wait_for(mut cmd: Command) -> FirstTrial {
+    fn wait_for(cmd: Command) -> FirstTrial {
+        FirstTrial::until(cmd, ": trial 1/")
+    }
+
+    /// The command started, once it has written a line of stderr that holds `needle`.
+    fn until(mut cmd: Command, needle: &str) -> FirstTrial {
         use std::io::BufRead;
         let mut child = cmd.stderr(Stdio::piped()).spawn().unwrap();
         let mut stderr = String::new();
@@ -191,7 +196,7 @@ impl FirstTrial {
             if let Some((_, name)) = line.split_once("on service ") {
                 service = Some(name.trim().to_string());
             }
-            if line.contains(": trial 1/") {
+            if line.contains(needle) {
                 break;
             }
         }
@@ -266,6 +271,113 @@ fn a_terminated_run_writes_its_finished_trials() {
     assert_eq!(trials.len() as u64, finished);
     wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
     assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Ctrl-C at a terminal signals the whole foreground process group. The evaluators a run
+/// spawned are in a group of their own, so they do not exit under the learner's last steps
+/// (which then saw them gone and started others, "evaluator ... exited; starting another"):
+/// the learner writes its finished trials and stops them itself.
+#[test]
+fn ctrl_c_at_a_terminal_stops_the_run_and_then_its_evaluators() {
+    use std::os::unix::process::CommandExt;
+    let _starts = starts();
+    let dir = temp("ctrl-c");
+    let exp = experiment(&dir, 1500, 20);
+    let out = dir.join("out");
+    let mut cmd = stepstone();
+    cmd.args(["run", exp.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots", "--workers", "2"]);
+    // The run leads a process group, as a shell's foreground job does.
+    cmd.process_group(0);
+    let started = FirstTrial::wait_for(cmd);
+    let (learner, service) = (started.child.id(), started.service.clone());
+    let evaluators = evaluator_children(learner);
+    assert_eq!(evaluators.len(), 2, "{}", started.stderr);
+    for &pid in &evaluators {
+        // SAFETY: `getpgid` has no memory-safety preconditions.
+        assert_eq!(unsafe { libc::getpgid(pid as i32) }, pid as i32, "evaluator {pid} leads a process group");
+    }
+    // SAFETY: sending a signal to a process group has no memory-safety preconditions.
+    unsafe { libc::kill(-(learner as i32), libc::SIGINT) };
+    let (status, stderr) = started.finish();
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(!stderr.contains("exited") && !stderr.contains("died"), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_str(&read(&out, "summary.json")).unwrap();
+    let finished = summary["trials_finished"].as_u64().unwrap();
+    assert!((1..40).contains(&finished), "{finished} trials finished: make the run longer");
+    wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
+    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Once the run is stopping (its stop flag raised), an evaluator that exits is not replaced,
+/// and a batch with none left fails at once: a Slurm `scancel` signals the evaluators with
+/// the learner, and the trials stop at their next step anyway.
+#[test]
+fn a_stopping_pool_does_not_replace_an_evaluator_that_exits() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use stepstone::eval::Backend;
+    let _starts = starts();
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut options = PoolOptions::new(1);
+    options.executable = Some(evaluator_exe());
+    options.stop = Some(Arc::clone(&stop));
+    let pool = ProcessPool::start(options).unwrap();
+    pool.wait_for_evaluators(1, Duration::from_secs(20)).unwrap();
+    let domain = Domain::from_toml("coupling = 3").unwrap();
+    let weights = vec![0.5f32; 2 * domain.n_rovers() * domain.n_weights()];
+    let failed = vec![false; domain.n_rovers()];
+    let mut outcomes = vec![AgentOutcome::default(); 2 * domain.n_rovers()];
+    let mut session = pool.open(&domain, 4).unwrap();
+    session.evaluate(&weights, &failed, RewardKind::Dpp, &mut outcomes).unwrap();
+    stop.store(true, Ordering::Relaxed);
+    let victim = pool.evaluators()[0];
+    // SAFETY: sending a signal to a process id has no memory-safety preconditions.
+    unsafe { libc::kill(victim as i32, libc::SIGTERM) };
+    wait_for("the pool to see its evaluator gone", Duration::from_secs(5), || pool.evaluators().is_empty());
+    let signalled = Instant::now();
+    let err = session.evaluate(&weights, &failed, RewardKind::Dpp, &mut outcomes).unwrap_err().to_string();
+    assert!(err.contains("the run is stopping and no evaluator process is left"), "{err}");
+    assert!(signalled.elapsed() < Duration::from_secs(5), "it waited {:?}", signalled.elapsed());
+    assert!(evaluator_children(std::process::id()).is_empty(), "an evaluator was started in its place");
+}
+
+/// A run stopped before any trial finished writes nothing: an earlier run's results in its
+/// `--out` stay as they were (they were replaced by an empty run's), and a folder it created
+/// is removed.
+#[test]
+fn a_run_stopped_before_any_trial_finished_writes_nothing() {
+    let _starts = starts();
+    let dir = temp("stopped-early");
+    let earlier = dir.join("earlier");
+    run_ok(&["run", experiment(&dir, 20, 1).to_str().unwrap(), "--no-plots", "--out", earlier.to_str().unwrap()]);
+    let files = |dir: &Path| -> Vec<(PathBuf, Vec<u8>)> {
+        let mut files: Vec<_> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .map(|p| (p.clone(), std::fs::read(p).unwrap()))
+            .collect();
+        files.sort();
+        files
+    };
+    let before = files(&earlier);
+    // Trials far longer than the test waits.
+    let exp = experiment(&dir, 1_000_000, 1);
+    let fresh = dir.join("fresh").join("out");
+    for (out, left) in [(&earlier, "is as it was"), (&fresh, "is removed")] {
+        let mut cmd = stepstone();
+        cmd.args(["run", exp.to_str().unwrap(), "--no-plots", "--workers", "2", "--out", out.to_str().unwrap()]);
+        let started = FirstTrial::until(cmd, " trials (");
+        // SAFETY: sending a signal to a process id has no memory-safety preconditions.
+        unsafe { libc::kill(started.child.id() as i32, libc::SIGINT) };
+        let (status, stderr) = started.finish();
+        assert_eq!(status.code(), Some(130), "{stderr}");
+        assert!(stderr.contains("interrupted before any of 2 trials finished: nothing was written"), "{stderr}");
+        assert!(stderr.contains(&format!("{} {left}", out.display())), "{stderr}");
+    }
+    assert_eq!(files(&earlier), before);
+    assert!(!dir.join("fresh").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -119,6 +119,31 @@ fn a_dead_server_fails_the_waiting_client_quickly() {
     stepstone_shared::wire::remove_run_files(stepstone::ipc::files_of(&service));
 }
 
+/// SIGHUP (the server's terminal closed) stops the server as Ctrl-C and SIGTERM do: it exits
+/// 0 with its evaluators stopped and no shared-memory file left, its own or its evaluators'.
+/// (SIGHUP's default ended it at once and left both.)
+#[test]
+fn a_hangup_stops_the_server_cleanly() {
+    let service = format!("rshup-{}", std::process::id());
+    let mut server = serve(&service);
+    let mut client = connect(&service);
+    client.evaluate(&vec![0.5; 12 * 101], RewardKind::Dpp, &mut Vec::new()).unwrap();
+    drop(client);
+    let pid = server.0.id();
+    // SAFETY: a signal to our own child has no memory-safety preconditions.
+    unsafe { libc::kill(pid as i32, libc::SIGHUP) };
+    let status = server.0.wait().unwrap();
+    assert!(status.success(), "{status}");
+    assert!(stepstone::ipc::files_of(&service).is_empty(), "{:?}", stepstone::ipc::files_of(&service));
+    let pool_files: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|name| name.starts_with(&format!("stepstone_run-{pid}-")))
+        .collect();
+    assert!(pool_files.is_empty(), "{pool_files:?}");
+}
+
 #[test]
 fn an_in_process_server_gives_the_same_rewards_with_no_evaluator_processes() {
     let service = format!("rsin-{}", std::process::id());

@@ -6,6 +6,9 @@ pub mod score;
 pub mod serve;
 pub mod sweep;
 
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
 use stepstone_evaluator::Kernel;
 
 use crate::failure::Failure;
@@ -153,8 +156,15 @@ impl EvaluationPlan {
     }
 
     /// Starts the backend: in-process (`parallel_teams` splits batches over threads), or a
-    /// pool of pinned evaluator processes on `service`.
-    pub fn start(&self, in_process: bool, parallel_teams: bool, service: Option<String>) -> Result<Started, Failure> {
+    /// pool of pinned evaluator processes on `service`. `stop` is the run's stop flag, when it
+    /// has one (see [`crate::ipc::PoolOptions::stop`]).
+    pub fn start(
+        &self,
+        in_process: bool,
+        parallel_teams: bool,
+        service: Option<String>,
+        stop: Option<Arc<AtomicBool>>,
+    ) -> Result<Started, Failure> {
         if self.in_process || in_process {
             let backend = crate::eval::InProcess { parallel_teams, kernel: self.kernel };
             return Ok(Started {
@@ -169,6 +179,7 @@ impl EvaluationPlan {
         options.pin = self.pin;
         options.service = service;
         options.kernel = self.kernel;
+        options.stop = stop;
         let pool = crate::ipc::ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
         pool.wait_for_evaluators(processes, std::time::Duration::from_secs(20))
             .map_err(|e| Failure::runtime(format!("{e:#}")))?;

@@ -41,13 +41,16 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     // The evaluation started before anything is written: a run whose evaluators cannot start
     // leaves no folder behind, and the files of an earlier run in `--out` as they were.
     let super::Started { backend, workers, threads: trial_threads, line } =
-        match plan.start(stateless, units < plan.workers, args.service.clone()) {
+        match plan.start(stateless, units < plan.workers, args.service.clone(), Some(Arc::clone(&stop))) {
             Ok(started) => started,
             Err(e) => {
                 out.discard();
                 return Err(e);
             }
         };
+    // An earlier run's `config.toml` in `--out`, put back if this run finishes no trial.
+    let earlier_config = std::fs::read(dir.join("config.toml")).ok();
+    let put_back = || restore_folder(&out, earlier_config.as_deref());
     results::write_atomic(&dir.join("config.toml"), results::config_toml(&experiment).as_bytes())
         .map_err(|e| Failure::input(format!("{}: {e}", dir.join("config.toml").display())))?;
     if let Some(line) = line {
@@ -65,8 +68,26 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
     ));
     let outcome = runner::run(&experiment, backend.as_ref(), trial_threads, &stop, &|done, planned, unit| {
         log.progress(done, planned, unit)
-    })?;
+    })
+    .inspect_err(|_| put_back())?;
     log.finish();
+    if outcome.records.is_empty() && outcome.interrupted {
+        // No trial finished: there is nothing to write, and results written over an earlier
+        // run's in `--out` would lose them.
+        put_back();
+        let left = if dir.exists() {
+            format!("{} is as it was", dir.display())
+        } else {
+            format!("{} is removed", dir.display())
+        };
+        return Err(match &outcome.failure {
+            Some(failure) => Failure::runtime(format!("{failure}; no trial finished, so nothing was written ({left})")),
+            None => Failure::Interrupted(format!(
+                "interrupted before any of {} trials finished: nothing was written ({left})",
+                outcome.planned
+            )),
+        });
+    }
     let kernel = if stateless { super::NO_KERNEL.to_string() } else { super::kernel_description(plan.kernel) };
     let provenance = Provenance::collect(backend.name(), kernel, trial_threads);
     write_results(dir, &experiment, &outcome, &provenance, !args.no_plots, &|m| log.line(m))?;
@@ -95,6 +116,22 @@ pub fn run(args: &RunArgs) -> Result<(), Failure> {
         )));
     }
     Ok(())
+}
+
+/// Puts `out` back as it was before the run wrote its `config.toml`: the earlier run's
+/// `config.toml` when there was one, else none, and the folders the run created removed when
+/// they are empty.
+fn restore_folder(out: &results::OutputDir, earlier_config: Option<&[u8]>) {
+    let path = out.path.join("config.toml");
+    match earlier_config {
+        Some(bytes) => {
+            let _ = results::write_atomic(&path, bytes);
+        }
+        None => {
+            let _ = std::fs::remove_file(&path);
+            out.discard();
+        }
+    }
 }
 
 /// Writes everything but `config.toml` (written before the run) into `dir`.
@@ -246,7 +283,7 @@ pub(crate) fn install_interrupt_handler(stop: Arc<AtomicBool>) {
 }
 
 /// Of the signals [`install_interrupt_handler`] handles, those ignored now.
-fn ignored_signals() -> Vec<libc::c_int> {
+pub(crate) fn ignored_signals() -> Vec<libc::c_int> {
     [libc::SIGINT, libc::SIGTERM, libc::SIGHUP]
         .into_iter()
         .filter(|&signal| {

@@ -3,6 +3,7 @@
 //! evaluated by a pool of pinned evaluator processes (or, `--in-process`, on the server's own
 //! threads) and answered, in the order it arrived.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
@@ -19,11 +20,30 @@ pub const QUEUE: usize = 64;
 /// Largest request in teams.
 pub const MAX_TEAMS: usize = 100_000;
 
+/// Raised by SIGHUP (the terminal the server runs in was closed): the server stops as on
+/// Ctrl-C or SIGTERM, which its iceoryx2 node catches. SIGHUP's default ended it at once and
+/// left its shared-memory files behind.
+static HUNG_UP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_hangup(_: libc::c_int) {
+    HUNG_UP.store(true, Ordering::Relaxed);
+}
+
+/// Catches SIGHUP, unless the server was started ignoring it (`nohup`).
+fn catch_hangup() {
+    if super::run::ignored_signals().contains(&libc::SIGHUP) {
+        return;
+    }
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe { libc::signal(libc::SIGHUP, on_hangup as *const () as libc::sighandler_t) };
+}
+
 fn log(message: &str) {
     crate::output::log_line(&format!("stepstone serve: {message}"));
 }
 
 pub fn run(args: &ServeArgs) -> Result<(), Failure> {
+    catch_hangup();
     let domain = super::domain_arg(args.domain.as_deref())?;
     let names = ServiceNames::new(&args.service).map_err(|e| Failure::input(format!("--service: {e}")))?;
     if args.workers == Some(0) {
@@ -38,7 +58,7 @@ pub fn run(args: &ServeArgs) -> Result<(), Failure> {
     };
     plan.check(&[&domain], "--domain", false)?;
     // In-process, each request's lane groups split over the threads.
-    let super::Started { backend, workers, .. } = plan.start(false, true, None)?;
+    let super::Started { backend, workers, .. } = plan.start(false, true, None, None)?;
     let threads = if args.in_process {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(workers).build();
         Some(pool.map_err(|e| Failure::runtime(format!("thread pool: {e}")))?)
@@ -141,7 +161,7 @@ pub fn serve(
     let mut outcomes: Vec<AgentOutcome> = Vec::new();
     let mut last_cleanup = Instant::now();
     loop {
-        if node.wait(Duration::ZERO).is_err() {
+        if node.wait(Duration::ZERO).is_err() || HUNG_UP.load(Ordering::Relaxed) {
             log("stopping");
             return Ok(());
         }

@@ -93,7 +93,7 @@ fn run_local(file: &Path, args: &SweepRunArgs) -> Result<(), Failure> {
     if stateless && let Some(warning) = super::rollout_options_unused(&args.evaluation, false, &sweep.file.name) {
         log.line(&warning);
     }
-    let super::Started { backend, threads, line, .. } = plan.start(stateless, false, None)?;
+    let super::Started { backend, threads, line, .. } = plan.start(stateless, false, None, Some(Arc::clone(&stop)))?;
     if let Some(line) = line {
         log.line(&format!("{}: {line}", sweep.file.name));
     }
