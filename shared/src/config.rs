@@ -39,14 +39,49 @@ pub enum WorldBounds {
     Clamp,
 }
 
-/// How POI values are drawn.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// How POI values are drawn: a number, or a table `{ min, max }`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum PoiValues {
     /// Every POI has this value.
     Fixed(f32),
     /// Uniform integers in `min..=max` (SPEC default `1..=10`).
     UniformInt { min: u32, max: u32 },
+}
+
+/// By hand rather than `untagged`, whose one message for any mistake ("data did not match any
+/// variant of untagged enum") named neither form; a table's errors name its field (`max`
+/// missing, an unknown `step`), as every other table's do.
+impl<'de> Deserialize<'de> for PoiValues {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<PoiValues, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Range {
+            min: u32,
+            max: u32,
+        }
+        struct Values;
+        impl<'de> serde::de::Visitor<'de> for Values {
+            type Value = PoiValues;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a number (every POI's value) or a table `{ min, max }` (uniform integers in min..=max)")
+            }
+            fn visit_f64<E>(self, v: f64) -> Result<PoiValues, E> {
+                Ok(PoiValues::Fixed(v as f32))
+            }
+            fn visit_i64<E>(self, v: i64) -> Result<PoiValues, E> {
+                Ok(PoiValues::Fixed(v as f32))
+            }
+            fn visit_u64<E>(self, v: u64) -> Result<PoiValues, E> {
+                Ok(PoiValues::Fixed(v as f32))
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<PoiValues, A::Error> {
+                let Range { min, max } = Range::deserialize(serde::de::value::MapAccessDeserializer::new(map))?;
+                Ok(PoiValues::UniformInt { min, max })
+            }
+        }
+        deserializer.deserialize_any(Values)
+    }
 }
 
 impl Default for PoiValues {
@@ -465,5 +500,25 @@ mod tests {
     fn fixed_poi_value_parses() {
         let d = parse("coupling = 1\npoi_value = 2.5").unwrap();
         assert_eq!(d.poi_value, PoiValues::Fixed(2.5));
+        assert_eq!(parse("coupling = 1\npoi_value = 3").unwrap().poi_value, PoiValues::Fixed(3.0));
+        let range = parse("coupling = 1\npoi_value = { min = 2, max = 7 }").unwrap();
+        assert_eq!(range.poi_value, PoiValues::UniformInt { min: 2, max: 7 });
+    }
+
+    /// A malformed `poi_value` says what it expects, or which field of the table is wrong;
+    /// a table's unknown field is refused, not ignored.
+    #[test]
+    fn malformed_poi_values_say_what_is_wrong() {
+        let cases = [
+            ("poi_value = [1.0, 2.0]", "a number (every POI's value) or a table `{ min, max }`"),
+            ("poi_value = \"high\"", "a number (every POI's value) or a table `{ min, max }`"),
+            ("poi_value = { min = 1 }", "missing field `max`"),
+            ("poi_value = { min = 1, max = 3, step = 1 }", "unknown field `step`"),
+            ("poi_value = { min = 1.5, max = 3 }", "invalid type: floating point `1.5`, expected u32"),
+        ];
+        for (text, expected) in cases {
+            let err = parse(&format!("coupling = 2\n{text}")).unwrap_err();
+            assert!(err.message.contains(expected), "{text:?}: {err}");
+        }
     }
 }
