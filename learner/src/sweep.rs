@@ -74,6 +74,20 @@ impl Sweep {
         // A value listed twice would make two cells of one name: the same trials run twice, and
         // both aggregated into one results folder.
         repeated("experiments", &file.experiments)?;
+        // An empty list reads as one left out (each experiment's own seed, no grid over that
+        // parameter): written out, it is more likely a mistake than a way to say that.
+        let raw: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::new("sweep", e.message().to_string()))?;
+        let grid = raw.get("grid").and_then(toml::Value::as_table);
+        let lists = [
+            ("seeds", raw.get("seeds")),
+            ("grid.coupling", grid.and_then(|g| g.get("coupling"))),
+            ("grid.rovers", grid.and_then(|g| g.get("rovers"))),
+        ];
+        for (field, value) in lists {
+            if value.and_then(toml::Value::as_array).is_some_and(Vec::is_empty) {
+                return Err(ConfigError::new(field, "is empty: list at least one value, or leave it out"));
+            }
+        }
         repeated("seeds", &file.seeds)?;
         repeated("grid.coupling", &file.grid.coupling)?;
         repeated("grid.rovers", &file.grid.rovers)?;

@@ -186,6 +186,10 @@ fn bad_sweeps_fail_with_exit_2() {
         ("name = \"x\"\nexperiments = [\"fig5.3\"]\n[grid]\nrovers = [4, 6, 4]\n", "grid.rovers: `4`"),
         // Two experiment files of one name.
         ("name = \"x\"\nexperiments = [\"e1.toml\", \"e2.toml\"]\n", "another experiment named `same`"),
+        // An empty list, written out: it read as one left out.
+        ("name = \"x\"\nexperiments = [\"fig5.3\"]\nseeds = []\n", "seeds: is empty"),
+        ("name = \"x\"\nexperiments = [\"fig5.3\"]\n[grid]\ncoupling = []\n", "grid.coupling: is empty"),
+        ("name = \"x\"\nexperiments = [\"fig5.3\"]\n[grid]\nrovers = []\n", "grid.rovers: is empty"),
         // A team too big for an evaluator process's samples: refused before the folder is made.
         ("name = \"x\"\nexperiments = [\"fig5.3\"]\n[grid]\nrovers = [30000]\n", "in-process"),
     ] {
