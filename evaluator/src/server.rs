@@ -93,6 +93,35 @@ pub fn process_alive(pid: u32) -> bool {
     }
 }
 
+/// Raised by SIGHUP once [`catch_hangup`] is called: the terminal a process started by hand
+/// runs in was closed. iceoryx2's node catches SIGINT and SIGTERM only; SIGHUP's default
+/// ended the process at once and left its shared-memory files behind.
+static HUNG_UP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_hangup(_: libc::c_int) {
+    HUNG_UP.store(true, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Catches SIGHUP ([`hung_up`] then says so), unless the process was started ignoring it
+/// (`nohup`), which it keeps doing.
+pub fn catch_hangup() {
+    // SAFETY: `sigaction` with a null new action only reads the current one into `old`, a
+    // valid out-pointer (all zeros is a valid `sigaction`); the handler installed only stores
+    // to an atomic, which is async-signal-safe.
+    unsafe {
+        let mut old: libc::sigaction = std::mem::zeroed();
+        if libc::sigaction(libc::SIGHUP, std::ptr::null(), &mut old) == 0 && old.sa_sigaction == libc::SIG_IGN {
+            return;
+        }
+        libc::signal(libc::SIGHUP, on_hangup as *const () as libc::sighandler_t);
+    }
+}
+
+/// Whether SIGHUP came since [`catch_hangup`].
+pub fn hung_up() -> bool {
+    HUNG_UP.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// Free bytes in `/dev/shm`, where the services' shared memory lives (`None`: not known).
 pub fn shm_free_bytes() -> Option<u64> {
     let path = std::ffi::CString::new("/dev/shm").ok()?;
@@ -110,7 +139,8 @@ fn log(message: &str) {
     let _ = writeln!(std::io::stderr().lock(), "stepstone-evaluator[{}]: {message}", std::process::id());
 }
 
-/// Serves until told to stop, until the learner is gone, or until SIGINT/SIGTERM.
+/// Serves until told to stop, until the learner is gone, or until SIGINT/SIGTERM (or SIGHUP,
+/// after [`catch_hangup`]).
 ///
 /// The last process out of a run removes what is left of it: an evaluator whose learner was
 /// killed (whose files iceoryx2 does not remove) and that finds no live node on the run's
@@ -226,7 +256,7 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
     let mut worked = false;
     let mut failed: Vec<bool> = Vec::new();
     'serve: loop {
-        if node.wait(Duration::ZERO).is_err() {
+        if node.wait(Duration::ZERO).is_err() || hung_up() {
             break;
         }
         // Right after work, poll for the next batch a little (a wake-up across cores costs

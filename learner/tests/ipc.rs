@@ -1108,6 +1108,42 @@ fn an_evaluator_with_no_learner_says_it_is_waiting() {
     assert!(seen.iter().any(|l| l.contains(&format!("no learner on service `{service}`"))), "{seen:?}");
 }
 
+/// An evaluator started by hand whose terminal is closed (SIGHUP) stops as on Ctrl-C: exit 0,
+/// its files removed. (SIGHUP's default ended it at once and left them.) Both the
+/// `stepstone-evaluator` executable and `stepstone evaluator`.
+#[test]
+fn an_evaluator_started_by_hand_stops_cleanly_on_sighup() {
+    let _starts = starts();
+    for (k, exe) in [evaluator_exe(), PathBuf::from(env!("CARGO_BIN_EXE_stepstone"))].into_iter().enumerate() {
+        let service = format!("hup-{k}-{}", std::process::id());
+        let mut cmd = Command::new(&exe);
+        if k == 1 {
+            let s = DEFAULT_SIZING;
+            cmd.args(["evaluator", "--max-evaluators", &s.max_evaluators.to_string()]);
+            cmd.args(["--max-batch-floats", &s.max_batch_floats.to_string()]);
+            cmd.args(["--max-result-outcomes", &s.max_result_outcomes.to_string()]);
+        }
+        let mut evaluator = cmd.args(["--service", &service]).stderr(Stdio::null()).spawn().unwrap();
+        wait_for("its services", Duration::from_secs(10), || !files_of(&service).is_empty());
+        // SAFETY: sending a signal to our own child has no memory-safety preconditions.
+        unsafe { libc::kill(evaluator.id() as i32, libc::SIGHUP) };
+        let mut status = None;
+        let exited = (0..500).any(|_| {
+            status = evaluator.try_wait().unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+            status.is_some()
+        });
+        if !exited {
+            let _ = evaluator.kill();
+            let _ = evaluator.wait();
+            panic!("{exe:?} went on serving after SIGHUP");
+        }
+        let status = status.expect("it exited");
+        assert!(status.success(), "{exe:?}: {status}");
+        assert!(files_of(&service).is_empty(), "{exe:?} left {:?}", files_of(&service));
+    }
+}
+
 #[test]
 fn batches_split_into_several_samples_equal_in_process_on_both_write_paths() {
     let _starts = starts();

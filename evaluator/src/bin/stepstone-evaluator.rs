@@ -70,6 +70,8 @@ fn main() {
             ..stepstone_shared::wire::DEFAULT_SIZING
         },
     };
+    // Started by hand in a terminal, a closed terminal stops it as Ctrl-C does.
+    stepstone_evaluator::server::catch_hangup();
     if let Err(e) = serve(&options) {
         fail(1, &e);
     }

@@ -69,6 +69,7 @@ pub fn evaluator(args: &crate::cli::EvaluatorArgs) -> Result<(), Failure> {
             ..stepstone_shared::wire::DEFAULT_SIZING
         },
     };
+    stepstone_evaluator::server::catch_hangup();
     stepstone_evaluator::server::serve(&options).map_err(Failure::Runtime)
 }
 

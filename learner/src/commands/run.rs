@@ -283,7 +283,7 @@ pub(crate) fn install_interrupt_handler(stop: Arc<AtomicBool>) {
 }
 
 /// Of the signals [`install_interrupt_handler`] handles, those ignored now.
-pub(crate) fn ignored_signals() -> Vec<libc::c_int> {
+fn ignored_signals() -> Vec<libc::c_int> {
     [libc::SIGINT, libc::SIGTERM, libc::SIGHUP]
         .into_iter()
         .filter(|&signal| {

@@ -3,7 +3,6 @@
 //! evaluated by a pool of pinned evaluator processes (or, `--in-process`, on the server's own
 //! threads) and answered, in the order it arrived.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
@@ -20,30 +19,13 @@ pub const QUEUE: usize = 64;
 /// Largest request in teams.
 pub const MAX_TEAMS: usize = 100_000;
 
-/// Raised by SIGHUP (the terminal the server runs in was closed): the server stops as on
-/// Ctrl-C or SIGTERM, which its iceoryx2 node catches. SIGHUP's default ended it at once and
-/// left its shared-memory files behind.
-static HUNG_UP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_hangup(_: libc::c_int) {
-    HUNG_UP.store(true, Ordering::Relaxed);
-}
-
-/// Catches SIGHUP, unless the server was started ignoring it (`nohup`).
-fn catch_hangup() {
-    if super::run::ignored_signals().contains(&libc::SIGHUP) {
-        return;
-    }
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe { libc::signal(libc::SIGHUP, on_hangup as *const () as libc::sighandler_t) };
-}
-
 fn log(message: &str) {
     crate::output::log_line(&format!("stepstone serve: {message}"));
 }
 
 pub fn run(args: &ServeArgs) -> Result<(), Failure> {
-    catch_hangup();
+    // A closed terminal (SIGHUP) stops it as Ctrl-C and SIGTERM do, which its node catches.
+    stepstone_evaluator::server::catch_hangup();
     let domain = super::domain_arg(args.domain.as_deref())?;
     let names = ServiceNames::new(&args.service).map_err(|e| Failure::input(format!("--service: {e}")))?;
     if args.workers == Some(0) {
@@ -161,7 +143,7 @@ pub fn serve(
     let mut outcomes: Vec<AgentOutcome> = Vec::new();
     let mut last_cleanup = Instant::now();
     loop {
-        if node.wait(Duration::ZERO).is_err() || HUNG_UP.load(Ordering::Relaxed) {
+        if node.wait(Duration::ZERO).is_err() || stepstone_evaluator::server::hung_up() {
             log("stopping");
             return Ok(());
         }
