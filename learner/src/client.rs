@@ -41,9 +41,9 @@ impl Client {
         let names = ServiceNames::new(service).map_err(|e| anyhow!(e))?;
         // A client that does not connect leaves nothing: iceoryx2 keeps a node's management
         // segment of the prefix after the node is gone (with no server, nobody else would
-        // remove it).
+        // remove it). Only that: a server starting under the name keeps its files.
         Client::connect_on(service, &names).inspect_err(|_| {
-            let _ = names.remove_files_if_unused();
+            let _ = names.remove_node_counter_if_alone();
         })
     }
 

@@ -103,6 +103,25 @@ fn a_client_with_no_server_fails_and_leaves_no_files() {
     assert!(stepstone::ipc::files_of(&service).is_empty(), "{:?}", stepstone::ipc::files_of(&service));
 }
 
+/// A client that finds no server removes only what its own node left (iceoryx2's counter of
+/// node ids), never a service's files. It had removed every file of the prefix when it saw no
+/// live node, and a client polling for a server that was starting then removed the files the
+/// server made between that check and the removal: the server served nobody ("the server did
+/// not come up", about once in a hundred starts under load). A file of the prefix stands in
+/// for the starting server's.
+#[test]
+fn a_client_that_finds_no_server_leaves_a_services_files_alone() {
+    let service = format!("rsleave-{}", std::process::id());
+    let standin = std::path::PathBuf::from(format!("/dev/shm/stepstone_{service}_standin.data"));
+    std::fs::write(&standin, b"a starting server's").unwrap();
+    let err = Client::connect(&service).err().expect("no server").to_string();
+    assert!(err.contains("no stepstone service"), "{err}");
+    // The client's own counter stays too (beside another file it cannot tell it is alone);
+    // the next server under the name removes both at its start.
+    assert!(stepstone::ipc::files_of(&service).contains(&standin), "{:?}", stepstone::ipc::files_of(&service));
+    stepstone_shared::wire::remove_run_files(stepstone::ipc::files_of(&service));
+}
+
 #[test]
 fn a_dead_server_fails_the_waiting_client_quickly() {
     let service = format!("rsdead-{}", std::process::id());

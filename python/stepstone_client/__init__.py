@@ -128,23 +128,32 @@ def _alive(pid: int) -> bool:
 _FILE_ROOTS = ("/dev/shm", "/tmp/iceoryx2")
 
 
-def _remove_files_if_unused(service: str, config) -> None:
-    """Removes the files of the service's prefix if no node on it is alive (or unknown)."""
+def _remove_node_counter_if_alone(service: str, config) -> None:
+    """Removes what a client that found no server leaves on the service's prefix, iceoryx2's
+    `global_mgmt` counter of node ids, when no other file of the prefix exists and no node on
+    it is alive (or unknown). It never removes a service's files: a server starting under the
+    name at that moment keeps them (stepstone's `ServiceNames::remove_node_counter_if_alone`)."""
+    prefix = f"stepstone_{service}_"
+    found = [
+        os.path.join(folder, name)
+        for root in _FILE_ROOTS
+        for folder, _, files in os.walk(root)
+        for name in files
+        if name.startswith(prefix)
+    ]
+    if not found or not all(path.endswith(".global_mgmt") for path in found):
+        return
     try:
         nodes = iox2.Node.list(iox2.ServiceType.Ipc, config)
     except Exception:
         return
     if any(not isinstance(node, iox2.NodeState.Dead) for node in nodes):
         return
-    prefix = f"stepstone_{service}_"
-    for root in _FILE_ROOTS:
-        for folder, _, files in os.walk(root):
-            for name in files:
-                if name.startswith(prefix):
-                    try:
-                        os.remove(os.path.join(folder, name))
-                    except OSError:
-                        pass
+    for path in found:
+        try:
+            os.remove(path)
+        except OSError:
+            pass
 
 
 class Client:
@@ -184,9 +193,9 @@ class Client:
         except Exception as e:  # the binding raises its own error types
             # A client that does not connect leaves nothing: iceoryx2 keeps the prefix's node
             # management segment after the node is gone, and with no server nobody else would
-            # remove it.
+            # remove it. Only that: a server starting under the name keeps its files.
             self._node = None
-            _remove_files_if_unused(service, config)
+            _remove_node_counter_if_alone(service, config)
             raise ServerGone(f"no stepstone service `{service}` is running ({e})") from None
         self._publisher = requests.publisher_builder().initial_max_slice_len(1024).allocation_strategy(
             iox2.AllocationStrategy.PowerOfTwo

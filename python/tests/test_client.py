@@ -196,6 +196,21 @@ def test_no_server_is_a_clear_error_and_leaves_no_files():
     assert not files_of(service), files_of(service)
 
 
+def test_a_client_that_finds_no_server_leaves_a_services_files_alone():
+    # A client removes only what its own node left, never a service's files: polling for a
+    # server that was starting, it had removed the files the server had just made. A file of
+    # the prefix stands in for the starting server's.
+    service = f"leave-{os.getpid()}"
+    standin = pathlib.Path(f"/dev/shm/stepstone_{service}_standin.data")
+    standin.write_bytes(b"a starting server's")
+    try:
+        with pytest.raises(ServerGone, match="no stepstone service"):
+            Client(service)
+        assert standin in files_of(service), files_of(service)
+    finally:
+        remove_files(service)
+
+
 def test_a_killed_client_leaves_nothing_behind(server):
     service, _, _ = server
     code = f"import sys; sys.path.insert(0, {str(ROOT / 'python')!r}); from stepstone_client import Client; c = Client({service!r}); print('up', flush=True); import time; time.sleep(60)"

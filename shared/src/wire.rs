@@ -163,20 +163,39 @@ impl ServiceNames {
     /// counter of node ids). Returns how many files it removed (0 when a node is alive).
     ///
     /// A process that creates a node on the prefix between the check and the removal would
-    /// lose its files; runs have fresh names unless one is given by hand.
+    /// lose its files; runs have fresh names unless one is given by hand. A client that finds
+    /// no server uses [`ServiceNames::remove_node_counter_if_alone`] instead.
     pub fn remove_files_if_unused(&self) -> Result<usize, String> {
-        let mut alive = 0;
-        Node::<Ipc>::list(&self.config()?, |state| {
-            if !matches!(state, NodeState::Dead(_)) {
-                alive += 1;
-            }
-            CallbackProgression::Continue
-        })
-        .map_err(|e| format!("listing the nodes of service {}: {e:?}", self.base))?;
-        if alive > 0 {
+        if self.any_node_alive()? {
             return Ok(0);
         }
         Ok(remove_run_files(self.files()))
+    }
+
+    /// Removes what a process that opened no service leaves on the prefix, the `global_mgmt`
+    /// counter of node ids, when no other file of the prefix exists and no node on it is
+    /// alive: a client that found no server. It never removes a service's files. (A client
+    /// polling for a server that was starting under the name removed them with
+    /// [`ServiceNames::remove_files_if_unused`] when they appeared between its check and its
+    /// removal, and the server then served nobody.)
+    pub fn remove_node_counter_if_alone(&self) -> Result<usize, String> {
+        let files = self.files();
+        let counter = |f: &std::path::PathBuf| f.extension().is_some_and(|e| e == "global_mgmt");
+        if files.is_empty() || !files.iter().all(counter) || self.any_node_alive()? {
+            return Ok(0);
+        }
+        Ok(remove_run_files(files))
+    }
+
+    /// Whether a node on this prefix is alive (or its state cannot be told).
+    fn any_node_alive(&self) -> Result<bool, String> {
+        let mut alive = false;
+        Node::<Ipc>::list(&self.config()?, |state| {
+            alive |= !matches!(state, NodeState::Dead(_));
+            CallbackProgression::Continue
+        })
+        .map_err(|e| format!("listing the nodes of service {}: {e:?}", self.base))?;
+        Ok(alive)
     }
 
     pub fn name(&self, what: &str) -> String {
