@@ -102,19 +102,23 @@ extern "C" fn on_hangup(_: libc::c_int) {
     HUNG_UP.store(true, std::sync::atomic::Ordering::Relaxed);
 }
 
+/// Whether `signal` is ignored now (`nohup`'s SIGHUP, a shell's background job's SIGINT).
+pub fn signal_ignored(signal: libc::c_int) -> bool {
+    // SAFETY: `sigaction` with a null new action only reads the current one into `old`, a
+    // valid out-pointer; all zeros is a valid `sigaction` value.
+    let mut old: libc::sigaction = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::sigaction(signal, std::ptr::null(), &mut old) };
+    rc == 0 && old.sa_sigaction == libc::SIG_IGN
+}
+
 /// Catches SIGHUP ([`hung_up`] then says so), unless the process was started ignoring it
 /// (`nohup`), which it keeps doing.
 pub fn catch_hangup() {
-    // SAFETY: `sigaction` with a null new action only reads the current one into `old`, a
-    // valid out-pointer (all zeros is a valid `sigaction`); the handler installed only stores
-    // to an atomic, which is async-signal-safe.
-    unsafe {
-        let mut old: libc::sigaction = std::mem::zeroed();
-        if libc::sigaction(libc::SIGHUP, std::ptr::null(), &mut old) == 0 && old.sa_sigaction == libc::SIG_IGN {
-            return;
-        }
-        libc::signal(libc::SIGHUP, on_hangup as *const () as libc::sighandler_t);
+    if signal_ignored(libc::SIGHUP) {
+        return;
     }
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe { libc::signal(libc::SIGHUP, on_hangup as *const () as libc::sighandler_t) };
 }
 
 /// Whether SIGHUP came since [`catch_hangup`].

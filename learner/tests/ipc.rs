@@ -241,53 +241,18 @@ fn lose_the_evaluator_after_the_first_trial(dir: &Path, args: &[&str]) -> String
     stderr
 }
 
-/// SIGTERM (a Slurm time limit or `scancel`, `timeout`, `kill`) stops a run as Ctrl-C does:
-/// it writes the trials that had finished, exits 130, stops its evaluators and leaves no
-/// shared-memory file. (Before, it ended the learner at once and every finished trial was
-/// lost.)
-#[test]
-fn a_terminated_run_writes_its_finished_trials() {
-    let _starts = starts();
-    let dir = temp("terminated");
-    let exp = experiment(&dir, 1500, 20);
-    let out = dir.join("out");
-    let mut cmd = stepstone();
-    cmd.args(["run", exp.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots", "--workers", "2"]);
-    let started = FirstTrial::wait_for(cmd);
-    let (learner, service) = (started.child.id(), started.service.clone());
-    let evaluators = evaluator_children(learner);
-    // SAFETY: sending a signal to a process id has no memory-safety preconditions.
-    unsafe { libc::kill(learner as i32, libc::SIGTERM) };
-    let (status, stderr) = started.finish();
-    assert_eq!(status.code(), Some(130), "{stderr}");
-    assert!(stderr.contains("interrupted: "), "{stderr}");
-    let summary: serde_json::Value = serde_json::from_str(&read(&out, "summary.json")).unwrap();
-    let finished = summary["trials_finished"].as_u64().unwrap();
-    assert!((1..40).contains(&finished), "{finished} trials finished: make the run longer");
-    assert_eq!((summary["interrupted"].as_bool(), summary.get("failure")), (Some(true), None));
-    assert!(read(&out, "README.md").contains("(interrupted: only finished trials are kept)"));
-    let rows = read(&out, "curves.csv");
-    let trials: std::collections::BTreeSet<_> = rows.lines().skip(1).map(trial_of).collect();
-    assert_eq!(trials.len() as u64, finished);
-    wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
-    assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
-    std::fs::remove_dir_all(&dir).unwrap();
-}
-
-/// Ctrl-C at a terminal signals the whole foreground process group. The evaluators a run
-/// spawned are in a group of their own, so they do not exit under the learner's last steps
-/// (which then saw them gone and started others, "evaluator ... exited; starting another"):
-/// the learner writes its finished trials and stops them itself.
-#[test]
-fn ctrl_c_at_a_terminal_stops_the_run_and_then_its_evaluators() {
+/// Runs the small experiment (20 trials per reward, 2 evaluator processes), leading a process
+/// group of its own as a shell's job does, and sends `signal` once its first trial is done: to
+/// the learner, or to its whole process group when `group` (as a terminal's Ctrl-C). Checks
+/// what any stopped run does: each evaluator leads a process group of its own, the run exits
+/// 130 having written some but not all of its 40 trials, its evaluators exit and no file is
+/// left. Returns its stderr, its results folder and how many trials finished.
+fn stop_a_run(dir: &Path, signal: libc::c_int, group: bool) -> (String, PathBuf, u64) {
     use std::os::unix::process::CommandExt;
-    let _starts = starts();
-    let dir = temp("ctrl-c");
-    let exp = experiment(&dir, 1500, 20);
+    let exp = experiment(dir, 1500, 20);
     let out = dir.join("out");
     let mut cmd = stepstone();
     cmd.args(["run", exp.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots", "--workers", "2"]);
-    // The run leads a process group, as a shell's foreground job does.
     cmd.process_group(0);
     let started = FirstTrial::wait_for(cmd);
     let (learner, service) = (started.child.id(), started.service.clone());
@@ -297,16 +262,49 @@ fn ctrl_c_at_a_terminal_stops_the_run_and_then_its_evaluators() {
         // SAFETY: `getpgid` has no memory-safety preconditions.
         assert_eq!(unsafe { libc::getpgid(pid as i32) }, pid as i32, "evaluator {pid} leads a process group");
     }
-    // SAFETY: sending a signal to a process group has no memory-safety preconditions.
-    unsafe { libc::kill(-(learner as i32), libc::SIGINT) };
+    let target = if group { -(learner as i32) } else { learner as i32 };
+    // SAFETY: sending a signal to a process or a process group has no memory-safety
+    // preconditions.
+    unsafe { libc::kill(target, signal) };
     let (status, stderr) = started.finish();
     assert_eq!(status.code(), Some(130), "{stderr}");
-    assert!(!stderr.contains("exited") && !stderr.contains("died"), "{stderr}");
     let summary: serde_json::Value = serde_json::from_str(&read(&out, "summary.json")).unwrap();
     let finished = summary["trials_finished"].as_u64().unwrap();
     assert!((1..40).contains(&finished), "{finished} trials finished: make the run longer");
     wait_for("the evaluators to exit", Duration::from_secs(5), || evaluators.iter().all(|&pid| !process_alive(pid)));
     assert!(files_of(&service).is_empty(), "left behind: {:?}", files_of(&service));
+    (stderr, out, finished)
+}
+
+/// SIGTERM (a Slurm time limit or `scancel`, `timeout`, `kill`) stops a run as Ctrl-C does:
+/// it writes the trials that had finished, exits 130, stops its evaluators and leaves no
+/// shared-memory file. (Before, it ended the learner at once and every finished trial was
+/// lost.)
+#[test]
+fn a_terminated_run_writes_its_finished_trials() {
+    let _starts = starts();
+    let dir = temp("terminated");
+    let (stderr, out, finished) = stop_a_run(&dir, libc::SIGTERM, false);
+    assert!(stderr.contains("interrupted: "), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_str(&read(&out, "summary.json")).unwrap();
+    assert_eq!((summary["interrupted"].as_bool(), summary.get("failure")), (Some(true), None));
+    assert!(read(&out, "README.md").contains("(interrupted: only finished trials are kept)"));
+    let rows = read(&out, "curves.csv");
+    let trials: std::collections::BTreeSet<_> = rows.lines().skip(1).map(trial_of).collect();
+    assert_eq!(trials.len() as u64, finished);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Ctrl-C at a terminal signals the whole foreground process group. The evaluators a run
+/// spawned are in a group of their own, so they do not exit under the learner's last steps
+/// (which then saw them gone and started others, "evaluator ... exited; starting another"):
+/// the learner writes its finished trials and stops them itself.
+#[test]
+fn ctrl_c_at_a_terminal_stops_the_run_and_then_its_evaluators() {
+    let _starts = starts();
+    let dir = temp("ctrl-c");
+    let (stderr, _, _) = stop_a_run(&dir, libc::SIGINT, true);
+    assert!(!stderr.contains("exited") && !stderr.contains("died"), "{stderr}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

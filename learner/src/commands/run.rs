@@ -286,13 +286,7 @@ pub(crate) fn install_interrupt_handler(stop: Arc<AtomicBool>) {
 fn ignored_signals() -> Vec<libc::c_int> {
     [libc::SIGINT, libc::SIGTERM, libc::SIGHUP]
         .into_iter()
-        .filter(|&signal| {
-            // SAFETY: `sigaction` with a null new action only reads the current one into
-            // `old`, a valid out-pointer; all zeros is a valid `sigaction` value.
-            let mut old: libc::sigaction = unsafe { std::mem::zeroed() };
-            let rc = unsafe { libc::sigaction(signal, std::ptr::null(), &mut old) };
-            rc == 0 && old.sa_sigaction == libc::SIG_IGN
-        })
+        .filter(|&signal| stepstone_evaluator::server::signal_ignored(signal))
         .collect()
 }
 
