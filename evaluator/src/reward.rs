@@ -462,10 +462,9 @@ impl RewardEngine {
         let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
         let mut sum = 0.0f32;
         for ty in 0..n_types {
+            // A type that needs none adds nothing (`need` = 0 distances merged): no branch for
+            // it here, which cost more than it saved (callgrind, fig5.9 setting, D++: 6%).
             let (need, start) = (needs[ty] as usize, slot_start[ty]);
-            if need == 0 {
-                continue;
-            }
             let stored = (counts[ty] as usize).min(need + 1);
             sum = add_nearest_with_copies(sum, &slots[start..start + stored], need, copies[ty] as usize, distance);
         }
