@@ -422,6 +422,8 @@ impl RewardEngine {
         let mut sum = 0.0f32;
         for ty in 0..n_types {
             let (need, start) = (needs[ty] as usize, slot_start[ty]);
+            // Kept, unlike in `observation_with`: without it D took more instructions
+            // (callgrind, fig5.9 setting: 562.7M -> 570.2M).
             if need == 0 {
                 continue;
             }
@@ -463,7 +465,8 @@ impl RewardEngine {
         let mut sum = 0.0f32;
         for ty in 0..n_types {
             // A type that needs none adds nothing (`need` = 0 distances merged): no branch for
-            // it here, which cost more than it saved (callgrind, fig5.9 setting, D++: 6%).
+            // it here, which cost more than it saved (callgrind, fig5.9 setting, D++: 5.6% of
+            // the instructions; `observation_without` keeps its branch, which pays there).
             let (need, start) = (needs[ty] as usize, slot_start[ty]);
             let stored = (counts[ty] as usize).min(need + 1);
             sum = add_nearest_with_copies(sum, &slots[start..start + stored], need, copies[ty] as usize, distance);
