@@ -142,14 +142,13 @@ impl RewardParams {
         if self.requirements.len() > u8::MAX as usize {
             return Err(ConfigError::new(field("requirements"), "at most 255 rover types"));
         }
-        if self.total_required() == 0 {
-            return Err(ConfigError::new(
-                field(if self.requirements.len() == 1 { "coupling" } else { "requirements" }),
-                "a POI must need at least one observer",
-            ));
-        }
+        let name = field(if self.requirements.len() == 1 { "coupling" } else { "requirements" });
+        // Before the total: 255 types of at most 1024 fit a `u32` sum.
         if self.requirements.iter().any(|&r| r > 1024) {
-            return Err(ConfigError::new(field("requirements"), "at most 1024 observers per type"));
+            return Err(ConfigError::new(name, "at most 1024 observers per type"));
+        }
+        if self.total_required() == 0 {
+            return Err(ConfigError::new(name, "a POI must need at least one observer"));
         }
         check_positive_finite(&field("observation_radius"), self.observation_radius)?;
         check_positive_finite(&field("min_distance"), self.min_distance)?;
@@ -332,7 +331,8 @@ impl DomainConfig {
         if self.rovers.is_empty() || self.rovers.len() > u8::MAX as usize {
             return Err(ConfigError::new("rovers", "must list 1 to 255 types"));
         }
-        let n_rovers: u32 = self.rovers.iter().sum();
+        // In `u64`: 255 counts of up to `u32::MAX` overflow a `u32` sum.
+        let n_rovers: u64 = self.rovers.iter().map(|&r| u64::from(r)).sum();
         if n_rovers == 0 || n_rovers > 1 << 16 {
             return Err(ConfigError::new("rovers", "the team must have 1 to 65536 rovers"));
         }
@@ -477,6 +477,13 @@ mod tests {
             ("rovers = [3, 3]\nrequirements = [1]", "requirements"),
             ("rovers = [3, 3]\nrequirements = [1, 4]", "requirements"),
             ("coupling = 3\npoi_value = { min = 5, max = 2 }", "poi_value"),
+            // Counts whose `u32` sum overflows (to 1, or to 0): named, not a panic in a debug
+            // build, nor, in a release one, a sum that wraps into range (4 GiB of rover types).
+            ("rovers = [4294967295, 2]\nrequirements = [1, 1]", "rovers"),
+            ("rovers = [4294967295, 1]\nrequirements = [1, 1]", "rovers"),
+            ("rovers = [3, 3]\nrequirements = [4294967295, 1]", "requirements"),
+            ("rovers = [3, 3]\nrequirements = [4294967295, 2]", "requirements"),
+            ("coupling = 4294967295", "coupling"),
         ];
         for (text, field) in cases {
             let err = parse(text).unwrap_err();
