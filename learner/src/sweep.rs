@@ -64,7 +64,12 @@ impl Sweep {
     pub fn load(path: &Path) -> Result<Sweep, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| ConfigError::new(path.display().to_string(), format!("cannot read: {e}")))?;
-        let file: SweepFile = toml::from_str(&text).map_err(|e| ConfigError::new("sweep", e.message().to_string()))?;
+        Sweep::parse(&text, path.parent().unwrap_or(Path::new(".")))
+    }
+
+    /// A sweep file's text; the experiment files it names are read from under `base`.
+    pub fn parse(text: &str, base: &Path) -> Result<Sweep, ConfigError> {
+        let file: SweepFile = toml::from_str(text).map_err(|e| ConfigError::new("sweep", e.message().to_string()))?;
         if file.name.is_empty() || file.name.contains(['/', '\\']) {
             return Err(ConfigError::new("name", "must be a non-empty name without slashes"));
         }
@@ -76,7 +81,7 @@ impl Sweep {
         repeated("experiments", &file.experiments)?;
         // An empty list reads as one left out (each experiment's own seed, no grid over that
         // parameter): written out, it is more likely a mistake than a way to say that.
-        let raw: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::new("sweep", e.message().to_string()))?;
+        let raw: toml::Table = toml::from_str(text).map_err(|e| ConfigError::new("sweep", e.message().to_string()))?;
         let grid = raw.get("grid").and_then(toml::Value::as_table);
         let lists = [
             ("seeds", raw.get("seeds")),
@@ -91,7 +96,6 @@ impl Sweep {
         repeated("seeds", &file.seeds)?;
         repeated("grid.coupling", &file.grid.coupling)?;
         repeated("grid.rovers", &file.grid.rovers)?;
-        let base = path.parent().unwrap_or(Path::new("."));
         let seeds: Vec<Option<u64>> =
             if file.seeds.is_empty() { vec![None] } else { file.seeds.iter().map(|&s| Some(s)).collect() };
         let couplings: Vec<Option<u32>> = if file.grid.coupling.is_empty() {
