@@ -328,6 +328,12 @@ fn check_learner(p: &CceaParams) -> Result<(), ConfigError> {
     Ok(())
 }
 
+/// Action values one stateless trial holds at most (8 bytes each).
+pub const MAX_STATELESS_VALUES: u64 = 100_000_000;
+/// Steps of the stateless optimum's dynamic programming one trial may take (about a second
+/// each billion, here).
+pub const MAX_OPTIMUM_STEPS: u64 = 4_000_000_000;
+
 fn check_stateless(p: &StatelessParams) -> Result<(), ConfigError> {
     let bad = |f: &str, m: &str| Err(ConfigError::new(format!("stateless.{f}"), m));
     if p.agents == 0 || p.agents > 100_000 {
@@ -344,6 +350,29 @@ fn check_stateless(p: &StatelessParams) -> Result<(), ConfigError> {
     }
     if p.episodes == 0 {
         return bad("episodes", "must be at least 1");
+    }
+    // Each trial holds `agents x pois` action values and computes the optimum first.
+    let cells = u64::from(p.agents) * u64::from(p.pois);
+    if cells > MAX_STATELESS_VALUES {
+        return Err(ConfigError::new(
+            "stateless.pois",
+            format!(
+                "{} agents x {} POIs is {cells} action values per trial; at most {MAX_STATELESS_VALUES}",
+                p.agents, p.pois
+            ),
+        ));
+    }
+    if p.optimum_steps() > MAX_OPTIMUM_STEPS {
+        return Err(ConfigError::new(
+            "stateless.agents",
+            format!(
+                "the best G of {} agents on {} POIs with coupling {} takes {} steps to find; at most {MAX_OPTIMUM_STEPS} (fewer agents, POIs or a lower coupling)",
+                p.agents,
+                p.pois,
+                p.coupling,
+                p.optimum_steps()
+            ),
+        ));
     }
     if !(p.value.is_finite() && p.value > 0.0) {
         return bad("value", "must be a finite number > 0");
@@ -403,6 +432,16 @@ mod tests {
                 "name = \"x\"\nrewards = [\"G\"]\ntrials = 1000\nrecord_every = 1\n[stateless]\nepisodes = 1000000"
                     .to_string(),
                 "record_every",
+            ),
+            // Too much for one trial: 10^10 action values (their count overflowed a `u32`
+            // before it was checked); an optimum of 4,000 agents on 1,000 POIs needing 1,000.
+            (
+                "name = \"x\"\nrewards = [\"G\"]\n[stateless]\nagents = 100000\npois = 100000".to_string(),
+                "stateless.pois",
+            ),
+            (
+                "name = \"x\"\nrewards = [\"G\"]\n[stateless]\nagents = 4000\npois = 1000\ncoupling = 1000".to_string(),
+                "stateless.agents",
             ),
         ];
         for (text, field) in cases {

@@ -76,27 +76,44 @@ impl StatelessParams {
     }
 
     /// The best achievable G: dynamic programming over POIs of how many agents each gets.
+    ///
+    /// A POI is given at most `C` agents: `V_n` is the same from `C` on and never falls, so
+    /// capping every count at `C` loses nothing, and the agents left over (with fewer than
+    /// all placed) could join a POI without lowering G. The best of "at most `N` agents" is
+    /// then the best of "exactly `N`", and the same number: every capped placement sums the
+    /// same values in the same POI order as the placement it came from, and rounding is
+    /// monotone. `O(P N min(C, N))` steps ([`StatelessParams::optimum_steps`]) where
+    /// counts up to `N` took `O(P N^2)`: minutes, not hours, for thousands of agents.
     pub fn optimum(&self) -> f64 {
         let n = self.agents as usize;
-        // best[a] = best G of the POIs seen so far using exactly `a` agents.
+        let cap = (self.coupling as usize).min(n);
+        // best[a] = best G of the POIs seen so far using exactly `a` agents (each at most `cap`).
         let mut best = vec![f64::NEG_INFINITY; n + 1];
+        let mut next = best.clone();
         best[0] = 0.0;
+        let values: Vec<f64> = (0..=cap).map(|k| self.poi_value(k as u32)).collect();
         for _ in 0..self.pois {
-            let mut next = vec![f64::NEG_INFINITY; n + 1];
+            next.fill(f64::NEG_INFINITY);
             for (used, &b) in best.iter().enumerate() {
                 if b == f64::NEG_INFINITY {
                     continue;
                 }
-                for k in 0..=n - used {
-                    let v = b + self.poi_value(k as u32);
+                for (k, &value) in values.iter().enumerate().take(n - used + 1) {
+                    let v = b + value;
                     if v > next[used + k] {
                         next[used + k] = v;
                     }
                 }
             }
-            best = next;
+            std::mem::swap(&mut best, &mut next);
         }
-        best[n]
+        best.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+    }
+
+    /// The inner steps of [`StatelessParams::optimum`] (at most): `P (N + 1) (min(C, N) + 1)`.
+    pub fn optimum_steps(&self) -> u64 {
+        let n = u64::from(self.agents);
+        u64::from(self.pois) * (n + 1) * (u64::from(self.coupling).min(n) + 1)
     }
 }
 
@@ -159,7 +176,7 @@ impl<'a> StatelessTrial<'a> {
         StatelessTrial {
             params,
             kind,
-            q: vec![0.0; (params.agents * params.pois) as usize],
+            q: vec![0.0; params.agents as usize * params.pois as usize],
             rng: stream_rng(seed, Stream::Exploration, 0),
             measure_rng: stream_rng(seed, Stream::Exploration, 1),
             optimum: params.optimum(),
@@ -229,6 +246,56 @@ mod tests {
             (0..=left).map(|k| go(params, left - k, pois_left - 1, acc + params.poi_value(k))).fold(f64::MIN, f64::max)
         }
         go(params, params.agents, params.pois, 0.0)
+    }
+
+    /// The dynamic programming the optimum had before its counts were capped at `C` (counts up
+    /// to `N` on every POI, exactly `N` agents placed).
+    fn uncapped_optimum(params: &StatelessParams) -> f64 {
+        let n = params.agents as usize;
+        let mut best = vec![f64::NEG_INFINITY; n + 1];
+        best[0] = 0.0;
+        for _ in 0..params.pois {
+            let mut next = vec![f64::NEG_INFINITY; n + 1];
+            for (used, &b) in best.iter().enumerate() {
+                if b == f64::NEG_INFINITY {
+                    continue;
+                }
+                for k in 0..=n - used {
+                    let v = b + params.poi_value(k as u32);
+                    if v > next[used + k] {
+                        next[used + k] = v;
+                    }
+                }
+            }
+            best = next;
+        }
+        best[n]
+    }
+
+    /// Capping the counts at `C` changes no bit of the optimum (so no committed curve, which
+    /// divides by it): values that do not add exactly, every objective, couplings above and
+    /// below the agents and POIs.
+    #[test]
+    fn the_capped_optimum_is_the_uncapped_one_bit_for_bit() {
+        for objective in [Objective::Step, Objective::Linear, Objective::Smooth] {
+            for value in [1.0, 0.1, 0.7, 3.3] {
+                for agents in [1, 2, 5, 12, 40, 61] {
+                    for pois in [1, 2, 3, 7, 25] {
+                        for coupling in [1, 2, 3, 6, 10, 41, 70] {
+                            let p = StatelessParams {
+                                agents,
+                                pois,
+                                coupling,
+                                objective,
+                                value,
+                                ..StatelessParams::default()
+                            };
+                            assert_eq!(p.optimum().to_bits(), uncapped_optimum(&p).to_bits(), "{p:?}");
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]
