@@ -22,7 +22,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Score one JSON case (a recorded trajectory) with G, D and D++; prints one JSON result.
+    /// Score one JSON case (a recorded trajectory) with G, D and D++; prints one JSON result
+    /// (with --lines, one per line of JSON Lines).
     Score(ScoreArgs),
     /// Run an experiment (a preset such as `fig5.3`, or a TOML file) and write its results folder.
     Run(RunArgs),
@@ -247,6 +248,10 @@ pub struct EvaluationArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct ScoreArgs {
-    /// The JSON case; standard input when absent or `-`.
+    /// The JSON case (with --lines, the cases); standard input when absent or `-`.
     pub file: Option<PathBuf>,
+    /// JSON Lines: one case per line in, one result per line out, each written as soon as its
+    /// line is read (a bad line's result is `{"line": N, "error": ...}`); blank lines are skipped.
+    #[arg(long)]
+    pub lines: bool,
 }

@@ -134,3 +134,101 @@ fn score_agrees_with_the_reference_from_outside() {
         }
     }
 }
+
+fn score_lines(input: &str) -> (i32, String, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+        .args(["score", "--lines"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child.stdin.take().unwrap().write_all(input.as_bytes()).unwrap();
+    let out = child.wait_with_output().unwrap();
+    (out.status.code().unwrap(), String::from_utf8(out.stdout).unwrap(), String::from_utf8(out.stderr).unwrap())
+}
+
+/// Random cases of one and of several types, in one stream: each line's answer is, byte for
+/// byte, what `stepstone score` prints for that case alone (one reward engine reused from
+/// case to case changes nothing).
+#[test]
+fn lines_answer_each_case_as_a_case_alone() {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+    let mut cases = Vec::new();
+    for k in 0..30 {
+        let n = rng.random_range(1..7usize);
+        let pois: Vec<[f64; 3]> = (0..rng.random_range(1..5))
+            .map(|_| [rng.random_range(0..8) as f64, rng.random_range(0..8) as f64, rng.random_range(1..=10) as f64])
+            .collect();
+        let states: Vec<Vec<[f64; 2]>> = (0..rng.random_range(1..5))
+            .map(|_| {
+                (0..n).map(|_| [rng.random_range(0.0..8.0f32) as f64, rng.random_range(0.0..8.0f32) as f64]).collect()
+            })
+            .collect();
+        let case = if k % 3 == 2 {
+            let types: Vec<u32> = (0..n).map(|j| (j % 2) as u32).collect();
+            json!({"pois": pois, "trajectory": states, "requirements": [1, 1], "rover_types": types})
+        } else {
+            json!({"pois": pois, "trajectory": states, "coupling": rng.random_range(1..4u32)})
+        };
+        cases.push(case.to_string());
+    }
+    let (code, out, err) = score_lines(&(cases.join("\n") + "\n"));
+    assert_eq!(code, 0, "{err}");
+    let lines: Vec<&str> = out.lines().collect();
+    assert_eq!(lines.len(), cases.len());
+    for (case, line) in cases.iter().zip(&lines) {
+        let (code, alone, err) = score(case);
+        assert_eq!(code, 0, "{err}");
+        assert_eq!(alone.trim_end(), *line, "{case}");
+    }
+}
+
+/// A bad line is answered in its place, naming its line and field; the lines after it are
+/// still scored; blank lines are skipped; the exit is 2 with one line on standard error.
+#[test]
+fn lines_answer_a_bad_line_in_place_and_go_on() {
+    let good = r#"{"pois": [[0, 0, 6]], "trajectory": [[[2, 0], [50, 50], [60, 50], [70, 50]]], "coupling": 3}"#;
+    let input =
+        format!("{good}\n\n{{\"pois\": [[0, 6]], \"trajectory\": [[[2, 0]]], \"coupling\": 3}}\nnot json\n{good}");
+    let (code, out, err) = score_lines(&input);
+    assert_eq!(code, 2, "{err}");
+    let lines: Vec<Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 4, "{out}");
+    assert_eq!(lines[0]["rewards"][0], json!({"D": 0.0, "Dpp": 1.5, "c": 2, "g_calls": 5}));
+    assert_eq!(lines[1]["line"], json!(3));
+    assert!(lines[1]["error"].as_str().unwrap().contains("pois[0]"), "{}", lines[1]);
+    assert_eq!(lines[2]["line"], json!(4));
+    assert!(lines[2]["error"].as_str().unwrap().contains("not valid JSON"), "{}", lines[2]);
+    assert_eq!(lines[3], lines[0]);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("2 of 4 cases") && err.contains("line 3"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+/// Through pipes, one case at a time: each answer arrives before the next case is written
+/// (no waiting for the end of the input), as a program that drives it needs.
+#[test]
+fn lines_answer_before_the_next_line_is_written() {
+    use std::io::{BufRead, BufReader};
+    let mut child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+        .args(["score", "--lines", "-"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    let mut stdout = BufReader::new(child.stdout.take().unwrap());
+    for k in 1..=5 {
+        writeln!(stdin, r#"{{"pois": [[0, 0, {k}]], "trajectory": [[[1, 0], [0, 1]]], "coupling": 2}}"#).unwrap();
+        stdin.flush().unwrap();
+        let mut line = String::new();
+        stdout.read_line(&mut line).unwrap();
+        let v: Value = serde_json::from_str(&line).unwrap();
+        // Two observers at distance 1 of a POI worth k: G = k / 1.
+        assert_eq!(v["G"], json!(k as f64), "{line}");
+    }
+    drop(stdin);
+    assert!(child.wait().unwrap().success());
+}
