@@ -1,4 +1,5 @@
-"""Client of `stepstone serve`: send team weights, get G, D and D++ rewards back.
+"""Client of `stepstone serve`: send team weights, get G, D and D++ rewards back; and
+`Scorer`, which scores recorded trajectories (from any simulator) through `stepstone score`.
 
 The protocol (service names, types, header fields, error codes) is in docs/protocol.md of
 the stepstone repository. Example::
@@ -15,15 +16,17 @@ the stepstone repository. Example::
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import random
+import subprocess
 import time
 from typing import Dict, Optional
 
 import iceoryx2 as iox2
 import numpy as np
 
-__all__ = ["Client", "StepstoneError", "ServerGone", "RequestRejected"]
+__all__ = ["Client", "Scorer", "StepstoneError", "ServerGone", "RequestRejected", "CaseRejected"]
 
 MAGIC = 0x5354_5053
 VERSION = 1
@@ -112,6 +115,87 @@ class RequestRejected(StepstoneError):
     def __init__(self, code: int, message: str):
         super().__init__(message)
         self.code = code
+
+
+class CaseRejected(StepstoneError):
+    """`stepstone score` found a case invalid; the message names the field."""
+
+
+class Scorer:
+    """One `stepstone score --lines` process kept open: G, D and D++ of recorded trajectories,
+    one case at a time, without starting a process for each. Example::
+
+        from stepstone_client import Scorer
+
+        with Scorer() as scorer:
+            r = scorer.score(pois=[[0, 0, 6]], trajectory=[[[2, 0], [50, 50], [60, 50]]], coupling=3)
+            r["G"], r["rewards"][0]["Dpp"], r["rewards"][0]["c"]
+
+    `pois` is `[x, y, value]` per POI and `trajectory` `[t][rover] = [x, y]` (lists or numpy
+    arrays); the other keys of a case (`coupling` or `requirements` with `rover_types`,
+    `observation_radius`, ...) are keyword arguments, as the README's `stepstone score` section
+    lists them. `binary` is the `stepstone` executable (default: `$STEPSTONE_BIN`, else
+    `stepstone` on the PATH).
+    """
+
+    def __init__(self, binary: Optional[str] = None):
+        binary = binary or os.environ.get("STEPSTONE_BIN") or "stepstone"
+        try:
+            self._proc = subprocess.Popen(
+                [binary, "score", "--lines"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                bufsize=1,
+            )
+        except OSError as e:
+            raise ServerGone(f"cannot start {binary} score --lines: {e}") from e
+
+    def score(self, pois, trajectory, **options) -> dict:
+        """The case's `{"G": g, "rewards": [{"D", "Dpp", "c", "g_calls"} per rover]}`;
+        `CaseRejected` if the case is not valid (the scorer goes on serving)."""
+        case = {"pois": np.asarray(pois, dtype=np.float64).tolist(),
+                "trajectory": np.asarray(trajectory, dtype=np.float64).tolist(), **options}
+        try:
+            line = json.dumps(case, allow_nan=False)
+        except ValueError as e:
+            raise CaseRejected(f"case: not valid JSON: {e}") from e
+        try:
+            self._proc.stdin.write(line + "\n")
+            self._proc.stdin.flush()
+            answer = self._proc.stdout.readline()
+        except (BrokenPipeError, ValueError):
+            answer = ""
+        if not answer:
+            raise ServerGone(f"stepstone score exited: {self._finish().strip()}")
+        result = json.loads(answer)
+        if "error" in result:
+            raise CaseRejected(result["error"])
+        return result
+
+    def _finish(self) -> str:
+        """Closes its input, waits for it to exit; what it wrote on standard error."""
+        if self._proc.stdin and not self._proc.stdin.closed:
+            try:
+                self._proc.stdin.close()
+            except BrokenPipeError:
+                pass
+        err = self._proc.stderr.read() if self._proc.stderr else ""
+        self._proc.wait()
+        return err
+
+    def close(self) -> None:
+        self._finish()
+        for stream in (self._proc.stdout, self._proc.stderr):
+            if stream:
+                stream.close()
+
+    def __enter__(self) -> "Scorer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def _alive(pid: int) -> bool:

@@ -1,5 +1,6 @@
 """The Python client against a real `stepstone serve`: same rewards as in-process
-evaluation, errors for bad requests, a clear error when the server dies."""
+evaluation, errors for bad requests, a clear error when the server dies; and `Scorer`
+against a real `stepstone score --lines`."""
 
 import json
 import os
@@ -13,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from stepstone_client import Client, RequestRejected, ServerGone
+from stepstone_client import CaseRejected, Client, RequestRejected, Scorer, ServerGone
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
@@ -247,3 +248,42 @@ def test_an_incompatible_client_gets_a_version_error(server, monkeypatch):
         # the answer's version), the error names the version mismatch.
         with pytest.raises(stepstone_client.StepstoneError, match="version mismatch"):
             client.evaluate(np.zeros((1, client.agents, client.weights_per_agent), dtype=np.float32))
+
+
+def test_scorer_answers_as_stepstone_score_does():
+    """`Scorer` keeps one `stepstone score --lines` open: each answer is what `stepstone score`
+    prints for the case alone; a bad case raises `CaseRejected` naming the field, and the
+    cases after it are still answered."""
+    binary = stepstone_binary()
+
+    def alone(case):
+        out = subprocess.run([binary, "score"], input=json.dumps(case), capture_output=True, text=True, check=True)
+        return json.loads(out.stdout)
+
+    toy = {"pois": [[0, 0, 6]], "trajectory": [[[2, 0], [50, 50], [60, 50], [70, 50]]], "coupling": 3}
+    traj = np.random.default_rng(1).uniform(0, 6, size=(5, 4, 2)).astype(np.float32)
+    mixed = {"pois": [[3, 3, 2], [1, 4, 5]], "trajectory": traj.tolist(), "requirements": [1, 1],
+             "rover_types": [0, 1, 0, 1], "time_aggregation": "sum"}
+    with Scorer(binary) as scorer:
+        assert scorer.score(**toy) == alone(toy)
+        assert scorer.score(np.array(toy["pois"]), np.array(toy["trajectory"]), coupling=3) == alone(toy)
+        with pytest.raises(CaseRejected, match="rover_types"):
+            scorer.score(pois=[[0, 0, 6]], trajectory=traj, requirements=[1, 1])
+        with pytest.raises(CaseRejected, match="not valid JSON"):
+            scorer.score(pois=[[0, 0, float("nan")]], trajectory=traj, coupling=2)
+        with pytest.raises(CaseRejected, match="pois"):
+            scorer.score(pois=[[0, 0]], trajectory=traj, coupling=2)
+        got = scorer.score(**mixed)
+        assert got == alone(mixed)
+        assert len(got["rewards"]) == 4
+
+
+def test_scorer_says_when_stepstone_is_gone():
+    with pytest.raises(ServerGone, match="cannot start"):
+        Scorer("/nonexistent/stepstone")
+    scorer = Scorer(stepstone_binary())
+    scorer._proc.kill()
+    scorer._proc.wait()
+    with pytest.raises(ServerGone, match="exited"):
+        scorer.score(pois=[[0, 0, 6]], trajectory=[[[1, 0]]], coupling=1)
+    scorer.close()
