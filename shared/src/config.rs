@@ -310,6 +310,14 @@ impl DomainConfig {
         if self.start_box > self.width.min(self.height) {
             return Err(ConfigError::new("start_box", "must fit inside the world"));
         }
+        if self.rovers.is_empty() || self.rovers.len() > u8::MAX as usize {
+            return Err(ConfigError::new("rovers", "must list 1 to 255 types"));
+        }
+        // In `u64`: 255 counts of up to `u32::MAX` overflow a `u32` sum.
+        let n_rovers: u64 = self.rovers.iter().map(|&r| u64::from(r)).sum();
+        if n_rovers == 0 || n_rovers > 1 << 16 {
+            return Err(ConfigError::new("rovers", "the team must have 1 to 65536 rovers"));
+        }
         if self.pois == 0 || self.pois > 1 << 16 {
             return Err(ConfigError::new("pois", "must be between 1 and 65536"));
         }
@@ -327,14 +335,6 @@ impl DomainConfig {
             if area_per_poi * self.pois as f32 > 0.5 * self.width * self.height {
                 return Err(ConfigError::new("min_poi_separation", "too large for that many POIs in this world"));
             }
-        }
-        if self.rovers.is_empty() || self.rovers.len() > u8::MAX as usize {
-            return Err(ConfigError::new("rovers", "must list 1 to 255 types"));
-        }
-        // In `u64`: 255 counts of up to `u32::MAX` overflow a `u32` sum.
-        let n_rovers: u64 = self.rovers.iter().map(|&r| u64::from(r)).sum();
-        if n_rovers == 0 || n_rovers > 1 << 16 {
-            return Err(ConfigError::new("rovers", "the team must have 1 to 65536 rovers"));
         }
         if self.steps == 0 || self.steps > 100_000 {
             return Err(ConfigError::new("steps", "must be between 1 and 100000"));
@@ -484,6 +484,8 @@ mod tests {
             ("rovers = [3, 3]\nrequirements = [4294967295, 1]", "requirements"),
             ("rovers = [3, 3]\nrequirements = [4294967295, 2]", "requirements"),
             ("coupling = 4294967295", "coupling"),
+            // Both out of range (as `bench --rovers 100000` scales the POIs): the rovers named.
+            ("rovers = [100000]\npois = 83333\ncoupling = 3", "rovers"),
         ];
         for (text, field) in cases {
             let err = parse(text).unwrap_err();
