@@ -265,6 +265,30 @@ fn bad_experiments_fail_with_exit_2_before_any_work() {
         assert!(err.contains(named) && err.contains("--in-process"), "{args:?}: {err}");
         assert!(!out_dir.exists(), "{args:?}: work started");
     }
+    // More evaluator processes than the services are sized for: bad input (exit 2), checked
+    // before the folder is made; with --in-process, threads, any number.
+    let out_dir = base.join("never");
+    let out = stepstone(&["run", "fig5.3", "--workers", "65", "--out", out_dir.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--workers") && err.contains("at most 64"), "{err}");
+    assert!(!out_dir.exists(), "work started");
+    let out = stepstone(&[
+        "run",
+        "fig5.3",
+        "--workers",
+        "65",
+        "--in-process",
+        "--trials",
+        "1",
+        "--generations",
+        "1",
+        "--no-plots",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    std::fs::remove_dir_all(&out_dir).unwrap();
     let out = stepstone(&["run", "fig9.9"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("preset"));

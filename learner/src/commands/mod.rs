@@ -152,6 +152,14 @@ impl EvaluationPlan {
     /// [`check_domain`], whose errors name the domains `what`.
     pub fn check(&self, domains: &[&stepstone_shared::Domain], what: &str, in_process: bool) -> Result<(), Failure> {
         let in_process = self.in_process || in_process;
+        let max = stepstone_shared::wire::DEFAULT_SIZING.max_evaluators;
+        // No domain (a sweep of stateless experiments only): no evaluator process either.
+        if !in_process && !domains.is_empty() && self.processes > max {
+            // Before the pool's own refusal, which is a run-time failure (exit 1) to it.
+            return Err(Failure::input(format!(
+                "--workers: at most {max} evaluator processes (the services are sized for {max}; threads with --in-process: any number)"
+            )));
+        }
         let evaluators = if in_process { self.workers } else { self.processes };
         domains.iter().try_for_each(|domain| check_domain(domain, what, self.kernel, evaluators, !in_process))
     }
