@@ -203,6 +203,17 @@ fn bad_sweeps_fail_with_exit_2() {
         );
         assert!(!dir.join("o").exists(), "{text}: the sweep's folder was made");
     }
+    // A sweep file that is not there: named once, for each command that reads one.
+    let (missing, o) = (dir.join("missing.toml"), dir.join("o"));
+    for command in [&["sweep"][..], &["sweep", "status"], &["sweep", "aggregate"]] {
+        let mut args = command.to_vec();
+        args.extend([missing.to_str().unwrap(), "--out", o.to_str().unwrap()]);
+        let out = stepstone(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert_eq!(err.matches("missing.toml").count(), 1, "{args:?}: {err}");
+        assert!(err.contains("cannot read"), "{args:?}: {err}");
+    }
     // Options for the evaluation of a local run, which would do nothing in a Slurm script.
     let rover = dir.join("rover.toml");
     std::fs::write(&rover, "name = \"y\"\nexperiments = [\"fig5.3\"]\n").unwrap();

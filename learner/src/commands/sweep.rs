@@ -46,7 +46,11 @@ fn load_checked(
     check: &dyn Fn(&[&stepstone_shared::Domain]) -> Result<(), Failure>,
     kernel: Option<Kernel>,
 ) -> Result<(Sweep, PathBuf), Failure> {
-    let sweep = Sweep::load(file).map_err(|e| Failure::input(format!("{}: {e}", file.display())))?;
+    // Read here, so a file that cannot be read is named once (`Sweep::load` names it too).
+    let text =
+        std::fs::read_to_string(file).map_err(|e| Failure::input(format!("{}: cannot read: {e}", file.display())))?;
+    let sweep = Sweep::parse(&text, file.parent().unwrap_or(Path::new(".")))
+        .map_err(|e| Failure::input(format!("{}: {e}", file.display())))?;
     let domains: Vec<_> = sweep.cells.iter().flat_map(|cell| cell.experiment.rover_domains()).collect();
     check(&domains)?;
     let out = out.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("results/sweeps").join(&sweep.file.name));
