@@ -362,15 +362,13 @@ fn check_stateless(p: &StatelessParams) -> Result<(), ConfigError> {
             ),
         ));
     }
-    if p.optimum_steps() > MAX_OPTIMUM_STEPS {
+    let steps = p.optimum_steps();
+    if steps > MAX_OPTIMUM_STEPS {
         return Err(ConfigError::new(
             "stateless.agents",
             format!(
-                "the best G of {} agents on {} POIs with coupling {} takes {} steps to find; at most {MAX_OPTIMUM_STEPS} (fewer agents, POIs or a lower coupling)",
-                p.agents,
-                p.pois,
-                p.coupling,
-                p.optimum_steps()
+                "the best G of {} agents on {} POIs with coupling {} takes {steps} steps to find; at most {MAX_OPTIMUM_STEPS} (fewer agents, POIs or a lower coupling)",
+                p.agents, p.pois, p.coupling
             ),
         ));
     }

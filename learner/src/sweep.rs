@@ -61,13 +61,8 @@ pub struct Sweep {
 }
 
 impl Sweep {
-    pub fn load(path: &Path) -> Result<Sweep, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError::new(path.display().to_string(), format!("cannot read: {e}")))?;
-        Sweep::parse(&text, path.parent().unwrap_or(Path::new(".")))
-    }
-
-    /// A sweep file's text; the experiment files it names are read from under `base`.
+    /// A sweep file's text; the experiment files it names are read from under `base` (the
+    /// file's folder: `commands::sweep` reads the file and names it in every error).
     pub fn parse(text: &str, base: &Path) -> Result<Sweep, ConfigError> {
         let file: SweepFile = toml::from_str(text).map_err(|e| ConfigError::new("sweep", e.message().to_string()))?;
         if file.name.is_empty() || file.name.contains(['/', '\\']) {

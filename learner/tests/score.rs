@@ -10,8 +10,13 @@ use stepstone_evaluator::reference::{self, Poi};
 use stepstone_shared::RewardParams;
 
 fn score(input: &str) -> (i32, String, String) {
+    stepstone_with_input(&["score"], input)
+}
+
+/// `stepstone ARGS` with `input` on standard input: exit code, stdout, stderr.
+fn stepstone_with_input(args: &[&str], input: &str) -> (i32, String, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
-        .arg("score")
+        .args(args)
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -136,16 +141,7 @@ fn score_agrees_with_the_reference_from_outside() {
 }
 
 fn score_lines(input: &str) -> (i32, String, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
-        .args(["score", "--lines"])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    child.stdin.take().unwrap().write_all(input.as_bytes()).unwrap();
-    let out = child.wait_with_output().unwrap();
-    (out.status.code().unwrap(), String::from_utf8(out.stdout).unwrap(), String::from_utf8(out.stderr).unwrap())
+    stepstone_with_input(&["score", "--lines"], input)
 }
 
 /// Random cases of one and of several types, in one stream: each line's answer is, byte for

@@ -46,7 +46,6 @@ fn load_checked(
     check: &dyn Fn(&[&stepstone_shared::Domain]) -> Result<(), Failure>,
     kernel: Option<Kernel>,
 ) -> Result<(Sweep, PathBuf), Failure> {
-    // Read here, so a file that cannot be read is named once (`Sweep::load` names it too).
     let text =
         std::fs::read_to_string(file).map_err(|e| Failure::input(format!("{}: cannot read: {e}", file.display())))?;
     let sweep = Sweep::parse(&text, file.parent().unwrap_or(Path::new(".")))
