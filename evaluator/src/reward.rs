@@ -15,6 +15,10 @@
 //! - A POI of type `tau` uses at most `req[tau]` copies of type `tau`, and rover `i` itself
 //!   stands with its copies, so `G(z_+nvec,i)` depends on `nvec` only through
 //!   `min(nvec[tau], cap[tau])`; the D++ sweep computes each distinct value once.
+//! - With every type at its cap (the full team's counterfactual, Algorithm 4's first) every
+//!   requirement is met wherever rover `i` observes, and each type's sum is its stored
+//!   distances up to rover `i`'s, then copies: no checks and no merge
+//!   (`RewardEngine::observation_full`).
 //!
 //! One rover type (the homogeneous domain) takes its own path, `one_type`: the same values
 //! from less bookkeeping (see there). Tests compare the two paths bit for bit.
@@ -120,6 +124,8 @@ pub struct RewardEngine {
     requirements: Vec<u32>,
     /// Start of each type's slots within one (POI, state) block.
     slot_start: Vec<usize>,
+    /// Within one block, each type's first `req` slots, type by type.
+    needed_slots: Vec<u32>,
     slots: usize,
     /// Number of counted states.
     n_states: usize,
@@ -154,8 +160,9 @@ pub struct RewardEngine {
     total_required: f32,
     /// The one-type (homogeneous) path.
     one: one_type::OneType,
-    /// Never take the one-type path, nor a constant number of types (tests check that the
-    /// paths give the same bits).
+    /// Never take the one-type path, nor a constant number of types, nor the full team's
+    /// specialised observation, `observation_full` (tests check that the paths give the same
+    /// bits).
     general_only: bool,
 }
 
@@ -165,7 +172,8 @@ impl RewardEngine {
     }
 
     /// An engine that always takes the general path, for any number of types (not the
-    /// one-type path, nor the one for a constant number of types): the same bits, slower.
+    /// one-type path, nor the one for a constant number of types, nor the full team's
+    /// observation without checks): the same bits, slower.
     /// For tests of the faster paths.
     #[doc(hidden)]
     pub fn general_only() -> RewardEngine {
@@ -274,16 +282,21 @@ impl RewardEngine {
         self.requirements.clear();
         self.requirements.extend_from_slice(&params.requirements);
         self.slot_start.clear();
+        self.needed_slots.clear();
         let mut slots = 0;
         for &need in &params.requirements {
             self.slot_start.push(slots);
+            self.needed_slots.extend(slots as u32..slots as u32 + need);
             slots += need as usize + 1;
         }
         self.slots = slots;
         self.total_required = params.total_required() as f32;
         self.n_states = n_states;
         let blocks = pois.len() * n_states;
-        self.top_distance.resize(blocks * slots, 0.0);
+        // Slots past a type's observers read as infinitely far (`observation_full` takes the
+        // rover's distance for them without a count): one fill per team.
+        self.top_distance.clear();
+        self.top_distance.resize(blocks * slots, f32::INFINITY);
         self.top_rover.resize(blocks * slots, 0);
         self.count.clear();
         self.count.resize(blocks * n_types, 0);
@@ -474,6 +487,24 @@ impl RewardEngine {
         block_value(params, self.total_required, value, sum)
     }
 
+    /// [`RewardEngine::observation_with`] with the copies at their caps (`RewardEngine::cap`:
+    /// each type's requirement, one fewer of the rover's own type), as the full team's
+    /// counterfactual has them: every requirement is met (the rover itself observes `block`),
+    /// and each type's merge takes its stored distances up to the rover's, then copies, which
+    /// never run out. The same sums in the same order, without the checks.
+    #[inline(always)]
+    fn observation_full(&self, block: usize, value: f32, params: &RewardParams, distance: f32) -> f32 {
+        let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
+        let mut sum = 0.0f32;
+        // Each type's slots ascending, infinite past the stored ones (`build`): once a slot is
+        // past the rover's distance, the rest of its type's are copies.
+        for &at in &self.needed_slots {
+            let stored = slots[at as usize];
+            sum += if stored <= distance { stored } else { distance };
+        }
+        block_value(params, self.total_required, value, sum)
+    }
+
     /// Fills `runs` for rover `i`, before its counterfactuals.
     fn runs_of(&mut self, i: usize, params: &RewardParams) {
         let mut runs = std::mem::take(&mut self.runs);
@@ -569,7 +600,11 @@ impl RewardEngine {
         let value = match hit {
             Some(k) => self.cache_values[k],
             None => {
-                let value = self.counterfactual(i, pois, params, &With::<T> { copies: &capped });
+                let value = if capped == self.cap && !self.general_only {
+                    self.counterfactual(i, pois, params, &Full)
+                } else {
+                    self.counterfactual(i, pois, params, &With::<T> { copies: &capped })
+                };
                 self.cache_keys.extend_from_slice(&capped);
                 self.cache_values.push(value);
                 value
@@ -612,6 +647,16 @@ impl<const T: usize> Changed for With<'_, T> {
     #[inline(always)]
     fn value(&self, engine: &RewardEngine, block: usize, value: f32, distance: f32, params: &RewardParams) -> f32 {
         engine.observation_with::<T>(block, value, params, self.copies, distance)
+    }
+}
+
+/// Every type's copies at their caps (D++ with the full team, or a sweep that reached it).
+struct Full;
+
+impl Changed for Full {
+    #[inline(always)]
+    fn value(&self, engine: &RewardEngine, block: usize, value: f32, distance: f32, params: &RewardParams) -> f32 {
+        engine.observation_full(block, value, params, distance)
     }
 }
 
