@@ -19,6 +19,8 @@
 //!   requirement is met wherever rover `i` observes, and each type's sum is its stored
 //!   distances up to rover `i`'s, then copies: no checks and no merge
 //!   (`RewardEngine::observation_full`).
+//! - Removing rover `i` (D) leaves a block's value alone where every requirement still holds
+//!   and `i` is not among its type's `req` nearest: the real value is kept, no sums.
 //!
 //! One rover type (the homogeneous domain) takes its own path, `one_type`: the same values
 //! from less bookkeeping (see there). Tests compare the two paths bit for bit.
@@ -161,8 +163,9 @@ pub struct RewardEngine {
     /// The one-type (homogeneous) path.
     one: one_type::OneType,
     /// Never take the one-type path, nor a constant number of types, nor the full team's
-    /// specialised observation, `observation_full` (tests check that the paths give the same
-    /// bits).
+    /// specialised observation (`observation_full`), nor D's real values where the rover is
+    /// not among the nearest (`observation_without`'s `KEPT`); tests check that the paths give
+    /// the same bits.
     general_only: bool,
 }
 
@@ -173,7 +176,7 @@ impl RewardEngine {
 
     /// An engine that always takes the general path, for any number of types (not the
     /// one-type path, nor the one for a constant number of types, nor the full team's
-    /// observation without checks): the same bits, slower.
+    /// observation without checks, nor D's shortcut): the same bits, slower.
     /// For tests of the faster paths.
     #[doc(hidden)]
     pub fn general_only() -> RewardEngine {
@@ -253,7 +256,11 @@ impl RewardEngine {
             }
             let ty = rover_types[i] as usize;
             self.runs_of(i, params);
-            let without = self.counterfactual(i, pois, params, &Without::<T> { rover: i as u32, ty });
+            let without = if self.general_only {
+                self.counterfactual(i, pois, params, &Without::<T, false> { rover: i as u32, ty })
+            } else {
+                self.counterfactual(i, pois, params, &Without::<T, true> { rover: i as u32, ty })
+            };
             agent.d = g - without;
             agent.g_computed = 2;
             if kind == RewardKind::Dpp {
@@ -410,9 +417,12 @@ impl RewardEngine {
     }
 
     /// [`RewardEngine::observation`] with rover `rover`, of type `removed`, taken out (it
-    /// observes `block`): the same sums, specialised.
+    /// observes `block`): the same sums, specialised. With `KEPT`, a block that keeps its
+    /// requirements (so the rover's type has at least `req + 1` stored) and where the rover
+    /// is not among its type's `req` nearest keeps its real value: every type keeps its
+    /// nearest, so the sums would be [`RewardEngine::observation`]'s.
     #[inline(always)]
-    fn observation_without<const T: usize>(
+    fn observation_without<const T: usize, const KEPT: bool>(
         &self,
         block: usize,
         value: f32,
@@ -430,8 +440,14 @@ impl RewardEngine {
                 return 0.0;
             }
         }
-        let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
         let rover_slots = &self.top_rover[block * self.slots..(block + 1) * self.slots];
+        if KEPT {
+            let start = slot_start[removed];
+            if !rover_slots[start..start + needs[removed] as usize].contains(&rover) {
+                return self.base_obs[block];
+            }
+        }
+        let slots = &self.top_distance[block * self.slots..(block + 1) * self.slots];
         let mut sum = 0.0f32;
         for ty in 0..n_types {
             let (need, start) = (needs[ty] as usize, slot_start[ty]);
@@ -624,16 +640,18 @@ trait Changed {
     fn value(&self, engine: &RewardEngine, block: usize, value: f32, distance: f32, params: &RewardParams) -> f32;
 }
 
-/// Rover `rover`, of type `ty`, removed (D), among `T` types (0: any number).
-struct Without<const T: usize> {
+/// Rover `rover`, of type `ty`, removed (D), among `T` types (0: any number); with `KEPT`,
+/// a block where the rover is not one of its type's `req` nearest keeps its real value (see
+/// [`RewardEngine::observation_without`]).
+struct Without<const T: usize, const KEPT: bool> {
     rover: u32,
     ty: usize,
 }
 
-impl<const T: usize> Changed for Without<T> {
+impl<const T: usize, const KEPT: bool> Changed for Without<T, KEPT> {
     #[inline(always)]
     fn value(&self, engine: &RewardEngine, block: usize, value: f32, _: f32, params: &RewardParams) -> f32 {
-        engine.observation_without::<T>(block, value, params, self.rover, self.ty)
+        engine.observation_without::<T, KEPT>(block, value, params, self.rover, self.ty)
     }
 }
 
