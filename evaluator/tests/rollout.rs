@@ -197,6 +197,65 @@ fn min_poi_separation_is_respected() {
     }
 }
 
+/// The POIs of `World::generate` drawn the plain way: each candidate tested against every POI
+/// placed before it (the generator looks only at the POIs in the cells around it).
+fn pois_by_scan(d: &Domain, seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut rng = stream_rng(seed, Stream::World, 0);
+    let (width, height) = (d.width as f64, d.height as f64);
+    let min_sep2 = (d.min_poi_separation as f64).powi(2);
+    let (mut xs, mut ys, mut values) = (Vec::new(), Vec::new(), Vec::new());
+    let stepstone_shared::PoiValues::UniformInt { min, max } = d.poi_value else { panic!("the cases draw values") };
+    for _ in 0..d.n_pois {
+        let (x, y) = loop {
+            let x = rng.random::<f64>() * width;
+            let y = rng.random::<f64>() * height;
+            let clear = xs.iter().zip(&ys).all(|(&px, &py): (&f32, &f32)| {
+                let (dx, dy) = (x - px as f64, y - py as f64);
+                dx * dx + dy * dy >= min_sep2
+            });
+            if clear {
+                break (x, y);
+            }
+        };
+        xs.push(x as f32);
+        ys.push(y as f32);
+        values.push(rng.random_range(min..=max) as f32);
+    }
+    (xs, ys, values)
+}
+
+/// The cells the generator buckets POIs in give the worlds of a scan of every POI, bit for
+/// bit: square and long thin worlds, one POI to a thousand, separations from a tiny one to
+/// the largest the domain allows (where most candidates are rejected), and none.
+#[test]
+fn separated_pois_are_those_of_a_scan_of_every_poi() {
+    let mut cases = 0;
+    for (width, height) in [(30.0f64, 30.0f64), (100.0, 5.0), (1000.0, 1.0), (7.0, 300.0)] {
+        for n in [1usize, 2, 10, 200, 1000] {
+            // The largest separation `DomainConfig::validate` accepts: `pi (s / 2)^2 n <= w h / 2`.
+            let largest = (2.0 * width * height / (std::f64::consts::PI * n as f64)).sqrt();
+            for fraction in [0.0, 1e-4, 0.3, 0.7, 0.95, 0.999] {
+                let text = format!(
+                    "coupling = 1\nwidth = {width}\nheight = {height}\nstart_box = 0.5\npois = {n}\nmin_poi_separation = {}",
+                    (fraction * largest) as f32
+                );
+                let d = domain(&text);
+                for seed in 0..3u64 {
+                    let world = World::generate(&d, seed);
+                    let (xs, ys, values) = pois_by_scan(&d, seed);
+                    assert_eq!(
+                        (&world.poi_x, &world.poi_y, &world.poi_value),
+                        (&xs, &ys, &values),
+                        "{width} x {height}, {n} POIs, separation {fraction} of the largest, seed {seed}"
+                    );
+                    cases += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(cases, 4 * 5 * 6 * 3);
+}
+
 /// The lane kernels check the weights on the way (in the transpose's pass over them), not
 /// by a scan before: wherever a NaN or infinity sits (in a 16-column block of the transpose
 /// or in its scalar tail, in a full lane group or in the part one), `evaluate` names the
