@@ -463,8 +463,8 @@ fn sense<M: LaneMath>(s: &LaneRollout, world: &World, j: usize, d_min: f32) -> [
         let (u, v) = M::bearing(&frame, xk, yk);
         M::add_quadrant(&mut rover_acc, &u, &v, inv);
     }
-    let [p0, p1, p2, p3] = poi_acc;
-    let [r0, r1, r2, r3] = rover_acc;
+    let [p0, p1, p2, p3] = M::finish_quadrants(poi_acc);
+    let [r0, r1, r2, r3] = M::finish_quadrants(rover_acc);
     [p0, p1, p2, p3, r0, r1, r2, r3]
 }
 

@@ -250,7 +250,7 @@ pub trait LaneMath {
     /// Adds `value` to the quadrant accumulator of `(u, v)` (`u` along the heading, `v` to
     /// its left), lane by lane, without branches: quadrant 1 where `u <= 0 < v`, 2 where
     /// `u < 0, v <= 0`, 3 where `u >= 0 > v`, 0 elsewhere (the fast variants: see
-    /// [`Avx512Fast::add_quadrant`]).
+    /// [`Avx512Fast::add_quadrant`]). The sums come out of [`LaneMath::finish_quadrants`].
     #[inline(always)]
     fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
         for l in 0..LANES {
@@ -265,6 +265,18 @@ pub trait LaneMath {
             acc[2][l] += select(q2, val, 0.0);
             acc[3][l] += select(q3, val, 0.0);
         }
+    }
+
+    /// Whether [`LaneMath::add_quadrant`] keeps running totals rather than the four sums
+    /// ([`Avx2Fast`]): [`LaneMath::finish_quadrants`] then takes their differences, which round
+    /// at the scale of all the values, not of each quadrant's.
+    const QUADRANT_TOTALS: bool = false;
+
+    /// The four quadrant sums from what [`LaneMath::add_quadrant`] accumulated from zeros:
+    /// the accumulators themselves, unless [`LaneMath::QUADRANT_TOTALS`].
+    #[inline(always)]
+    fn finish_quadrants(acc: [Lanes; 4]) -> [Lanes; 4] {
+        acc
     }
 
     /// `out[place[r]][l] = rows[l * row_len + r]` for the first `rows.len() / row_len` teams
@@ -498,7 +510,7 @@ const EXP2_LIMIT: f32 = 100.0;
 /// there), where the variant's own rounding of `(u, v)` decides anyway; an object at the
 /// rover itself is in quadrant 0 in both. Each sum adds the same values in the same order
 /// as in the exact variants (the others add `+0`, which leaves a sum of non-negative values
-/// as it is).
+/// as it is); [`Avx2Fast`] keeps running totals instead and takes their differences.
 #[cfg(target_arch = "x86_64")]
 pub struct Avx512Fast;
 
@@ -1027,8 +1039,15 @@ impl LaneMath for Avx2Fast {
         }
     }
 
-    /// The fast quadrants (see [`Avx512Fast`]) with vector masks: two compares, six `and`s
-    /// and four adds per half.
+    /// The fast quadrants (see [`Avx512Fast`]) as four running totals: of quadrant 0 (`u >= 0,
+    /// v >= 0`), of `v >= 0`, of `u >= 0` and of every value. Two compares, three `and`s and
+    /// four adds per half, where the four sums themselves took six `and`s; the sensing loops
+    /// are bound by the vector ports, so that is 0.955x the time of a D++ evaluation (AMD EPYC
+    /// Zen 2, 12 alternating rounds). The differences in [`Avx2Fast::finish_quadrants`] round
+    /// at the scale of the total: the worst one-step difference from the scalar rollout went
+    /// from 1.9e-6 to 2.9e-6, and 318 of 320 whole rollouts stay within 1e-3 (317 before).
+    const QUADRANT_TOTALS: bool = true;
+
     #[inline(always)]
     fn add_quadrant(acc: &mut [Lanes; 4], u: &Lanes, v: &Lanes, value: &Lanes) {
         use std::arch::x86_64::*;
@@ -1039,13 +1058,33 @@ impl LaneMath for Avx2Fast {
             for h in 0..2 {
                 let right = _mm256_cmp_ps::<_CMP_GE_OQ>(u[h], zero);
                 let upper = _mm256_cmp_ps::<_CMP_GE_OQ>(v[h], zero);
-                let (up, low) = (_mm256_and_ps(upper, value[h]), _mm256_andnot_ps(upper, value[h]));
+                let up = _mm256_and_ps(upper, value[h]);
                 sums[0][h] = _mm256_add_ps(sums[0][h], _mm256_and_ps(right, up));
-                sums[1][h] = _mm256_add_ps(sums[1][h], _mm256_andnot_ps(right, up));
-                sums[2][h] = _mm256_add_ps(sums[2][h], _mm256_andnot_ps(right, low));
-                sums[3][h] = _mm256_add_ps(sums[3][h], _mm256_and_ps(right, low));
+                sums[1][h] = _mm256_add_ps(sums[1][h], up);
+                sums[2][h] = _mm256_add_ps(sums[2][h], _mm256_and_ps(right, value[h]));
+                sums[3][h] = _mm256_add_ps(sums[3][h], value[h]);
             }
             *acc = [avx2::store(sums[0]), avx2::store(sums[1]), avx2::store(sums[2]), avx2::store(sums[3])];
+        }
+    }
+
+    /// Quadrant 0 is its total; 1 is `(v >= 0) - q0`, 3 is `(u >= 0) - q0`, and 2 is
+    /// `(all - (u >= 0)) - q1`. Quadrants 1 and 3 are exactly zero when nothing fell in them (the two totals
+    /// then added the same values), quadrant 2 when nothing has `u < 0`; otherwise each is
+    /// within a few units in the last place of the total.
+    #[inline(always)]
+    fn finish_quadrants(acc: [Lanes; 4]) -> [Lanes; 4] {
+        use std::arch::x86_64::*;
+        // SAFETY: as above.
+        unsafe {
+            let [ru, u, r, t] = [avx2::load(acc[0]), avx2::load(acc[1]), avx2::load(acc[2]), avx2::load(acc[3])];
+            let (mut q1, mut q2, mut q3) = (ru, ru, ru);
+            for h in 0..2 {
+                q1[h] = _mm256_sub_ps(u[h], ru[h]);
+                q3[h] = _mm256_sub_ps(r[h], ru[h]);
+                q2[h] = _mm256_sub_ps(_mm256_sub_ps(t[h], r[h]), q1[h]);
+            }
+            [avx2::store(ru), avx2::store(q1), avx2::store(q2), avx2::store(q3)]
         }
     }
 
@@ -1289,9 +1328,13 @@ mod tests {
         fast_variants!(bearing_error -> f64, check);
     }
 
-    /// `M`'s quadrant sums of `objects` (`(u, v, value)` per lane) against the exact ones:
-    /// the same bits, but for objects on the two rays where the fast quadrants differ, which
-    /// must land where [`Avx512Fast`] says.
+    /// `M`'s quadrants against the exact ones. Each object alone lands in the exact quadrant
+    /// with its value's bits (`+0` in the others), but for objects on the two rays where the
+    /// fast quadrants differ, which must land where [`Avx512Fast`] says. Sixteen objects' sums
+    /// are then what each quadrant got, added in order: the same bits, or with
+    /// [`LaneMath::QUADRANT_TOTALS`] within the rounding of the totals and their differences
+    /// (16 terms: each total within `15 u` of the lanes' sum of values, `u = 2^-24`; four
+    /// totals, three differences and the reference's own rounding: `80 u` of it).
     fn check_fast_quadrants<M: LaneMath>() {
         let mut next = uniform(0x9e37_79b9_7f4a_7c15);
         // A coordinate: often exactly zero (of either sign), else anything in [-2, 2).
@@ -1300,21 +1343,28 @@ mod tests {
             1 => -0.0,
             _ => 4.0 * r - 2.0,
         };
+        let tolerance = 80.0 * f32::EPSILON / 2.0;
         let (mut off, mut on) = (0, 0);
         for _ in 0..2000 {
-            let (mut fast, mut exact) = ([ZERO; 4], [ZERO; 4]);
-            let mut moved = [[0usize; 2]; LANES];
+            let (mut fast, mut expected, mut total) = ([ZERO; 4], [ZERO; 4], ZERO);
             for _ in 0..16 {
                 let (mut u, mut v, mut value) = (ZERO, ZERO, ZERO);
                 for l in 0..LANES {
                     (u[l], v[l], value[l]) = (coordinate(next()), coordinate(next()), 0.1 + next());
                 }
-                let (before, was) = (fast, exact);
-                M::add_quadrant(&mut fast, &u, &v, &value);
+                let (mut alone, mut exact) = ([ZERO; 4], [ZERO; 4]);
+                M::add_quadrant(&mut alone, &u, &v, &value);
+                let alone = M::finish_quadrants(alone);
                 Exact::add_quadrant(&mut exact, &u, &v, &value);
+                M::add_quadrant(&mut fast, &u, &v, &value);
                 for l in 0..LANES {
-                    let moves = (0..4).map(|q| fast[q][l] != before[q][l]).position(|x| x);
-                    let want = (0..4).map(|q| exact[q][l] != was[q][l]).position(|x| x);
+                    // Values are at least 0.1: the quadrant an object went to is not zero.
+                    let lands = (0..4).position(|q| alone[q][l] != 0.0).expect("the object lands somewhere");
+                    let want = (0..4).position(|q| exact[q][l] != 0.0).expect("the object lands somewhere");
+                    let bits: Vec<u32> = (0..4).map(|q| alone[q][l].to_bits()).collect();
+                    let mut only = vec![0u32; 4];
+                    only[lands] = value[l].to_bits();
+                    assert_eq!(bits, only, "({}, {}): the value alone, +0 elsewhere", u[l], v[l]);
                     let ray = if u[l] == 0.0 && v[l] > 0.0 {
                         Some((0, 1))
                     } else if u[l] < 0.0 && v[l] == 0.0 {
@@ -1324,26 +1374,28 @@ mod tests {
                     };
                     match ray {
                         Some((here, there)) => {
-                            assert_eq!((moves, want), (Some(here), Some(there)), "({}, {})", u[l], v[l]);
-                            moved[l] = [here, there];
+                            assert_eq!((lands, want), (here, there), "({}, {})", u[l], v[l]);
                             on += 1;
                         }
                         None => {
-                            assert_eq!(moves, want, "({}, {}): quadrant", u[l], v[l]);
+                            assert_eq!(lands, want, "({}, {}): quadrant", u[l], v[l]);
                             off += 1;
                         }
                     }
+                    expected[lands][l] += value[l];
+                    total[l] += value[l];
                 }
-                // The rest of the check compares sums: move the ray objects' values across.
-                for (l, [here, there]) in moved.iter_mut().enumerate() {
-                    if here != there {
-                        fast[*here][l] = before[*here][l];
-                        fast[*there][l] = exact[*there][l];
-                        *here = 0;
-                        *there = 0;
+            }
+            let sums = M::finish_quadrants(fast);
+            for q in 0..4 {
+                for l in 0..LANES {
+                    if M::QUADRANT_TOTALS {
+                        let error = (sums[q][l] - expected[q][l]).abs();
+                        assert!(error <= tolerance * total[l], "quadrant {q}: {} for {}", sums[q][l], expected[q][l]);
+                    } else {
+                        assert_eq!(sums[q][l].to_bits(), expected[q][l].to_bits(), "quadrant {q}");
                     }
                 }
-                assert_eq!(fast.map(|q| q.map(f32::to_bits)), exact.map(|q| q.map(f32::to_bits)));
             }
         }
         assert!(on > 1000 && off > 100_000, "both kinds of objects: {on} on the rays, {off} off them");
