@@ -1069,9 +1069,9 @@ impl LaneMath for Avx2Fast {
     }
 
     /// Quadrant 0 is its total; 1 is `(v >= 0) - q0`, 3 is `(u >= 0) - q0`, and 2 is
-    /// `(all - (u >= 0)) - q1`. Quadrants 1 and 3 are exactly zero when nothing fell in them (the two totals
-    /// then added the same values), quadrant 2 when nothing has `u < 0`; otherwise each is
-    /// within a few units in the last place of the total.
+    /// `(all - (u >= 0)) - q1`. Quadrants 1 and 3 are exactly zero when nothing fell in them
+    /// (the two totals then added the same values), quadrant 2 when nothing has `u < 0`;
+    /// otherwise each is within a few units in the last place of the total.
     #[inline(always)]
     fn finish_quadrants(acc: [Lanes; 4]) -> [Lanes; 4] {
         use std::arch::x86_64::*;
