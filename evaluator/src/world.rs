@@ -110,14 +110,16 @@ struct Cells {
 const NONE: u32 = u32::MAX;
 
 impl Cells {
-    /// Cells for `n` POIs of a `width x height` world, `min_sep > 0` apart. Cells are at least
-    /// `min_sep` wide (what `clear` needs), and at least `sqrt(width height / n)` and
-    /// `max(width, height) / n` wide, which keeps them to about `3 n` whatever the
-    /// separation and the world's shape. (The separations `DomainConfig::validate` accepts are
-    /// at most `0.8 sqrt(width height / n)`, so the cells are sized by the count.)
+    /// Cells for `n` POIs of a `width x height` world, `min_sep > 0` apart. Cells are a little
+    /// wider than `min_sep` (what `clear` needs: two points closer than it are then less than
+    /// a cell apart by a margin the rounding of `v / size` cannot take away), and at least
+    /// `sqrt(width height / n)` and `max(width, height) / n` wide, which keeps them to about
+    /// `3 n` whatever the separation and the world's shape. (The separations
+    /// `DomainConfig::validate` accepts are at most `0.8 sqrt(width height / n)`, so the cells
+    /// are sized by the count.)
     fn new(width: f64, height: f64, min_sep: f64, n: usize) -> Cells {
         let n_f = n.max(1) as f64;
-        let size = min_sep.max((width * height / n_f).sqrt()).max(width.max(height) / n_f);
+        let size = (1.001 * min_sep).max((width * height / n_f).sqrt()).max(width.max(height) / n_f);
         let count = |side: f64| ((side / size).ceil() as usize).max(1);
         let (nx, ny) = (count(width), count(height));
         Cells { size, nx, ny, head: vec![NONE; nx * ny], next: Vec::with_capacity(n) }
