@@ -1042,8 +1042,8 @@ impl LaneMath for Avx2Fast {
     /// The fast quadrants (see [`Avx512Fast`]) as four running totals: of quadrant 0 (`u >= 0,
     /// v >= 0`), of `v >= 0`, of `u >= 0` and of every value. Two compares, three `and`s and
     /// four adds per half, where the four sums themselves took six `and`s; the sensing loops
-    /// are bound by the vector ports, so that is 0.955x the time of a D++ evaluation (AMD EPYC
-    /// Zen 2, 12 alternating rounds). The differences in [`Avx2Fast::finish_quadrants`] round
+    /// are bound by the vector ports, so a D++ evaluation took 0.955x and 0.981x the time in
+    /// two sets of alternating rounds (AMD EPYC Zen 2). The differences in [`Avx2Fast::finish_quadrants`] round
     /// at the scale of the total: the worst one-step difference from the scalar rollout went
     /// from 1.9e-6 to 2.9e-6, and 318 of 320 whole rollouts stay within 1e-3 (317 before).
     const QUADRANT_TOTALS: bool = true;
