@@ -1043,9 +1043,10 @@ impl LaneMath for Avx2Fast {
     /// v >= 0`), of `v >= 0`, of `u >= 0` and of every value. Two compares, three `and`s and
     /// four adds per half, where the four sums themselves took six `and`s; the sensing loops
     /// are bound by the vector ports, so a D++ evaluation took 0.955x and 0.981x the time in
-    /// two sets of alternating rounds (AMD EPYC Zen 2). The differences in [`Avx2Fast::finish_quadrants`] round
-    /// at the scale of the total: the worst one-step difference from the scalar rollout went
-    /// from 1.9e-6 to 2.9e-6, and 318 of 320 whole rollouts stay within 1e-3 (317 before).
+    /// two sets of alternating rounds (AMD EPYC Zen 2). The differences in
+    /// [`Avx2Fast::finish_quadrants`] round at the scale of the total: the worst one-step
+    /// difference from the scalar rollout went from 1.9e-6 to 2.9e-6, and 318 of 320 whole
+    /// rollouts stay within 1e-3 (317 before).
     const QUADRANT_TOTALS: bool = true;
 
     #[inline(always)]

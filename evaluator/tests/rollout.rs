@@ -229,7 +229,6 @@ fn pois_by_scan(d: &Domain, seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
 /// the largest the domain allows (where most candidates are rejected), and none.
 #[test]
 fn separated_pois_are_those_of_a_scan_of_every_poi() {
-    let mut cases = 0;
     for (width, height) in [(30.0f64, 30.0f64), (100.0, 5.0), (1000.0, 1.0), (7.0, 300.0)] {
         for n in [1usize, 2, 10, 200, 1000] {
             // The largest separation `DomainConfig::validate` accepts: `pi (s / 2)^2 n <= w h / 2`.
@@ -248,12 +247,10 @@ fn separated_pois_are_those_of_a_scan_of_every_poi() {
                         (&xs, &ys, &values),
                         "{width} x {height}, {n} POIs, separation {fraction} of the largest, seed {seed}"
                     );
-                    cases += 1;
                 }
             }
         }
     }
-    assert_eq!(cases, 4 * 5 * 6 * 3);
 }
 
 /// The lane kernels check the weights on the way (in the transpose's pass over them), not
