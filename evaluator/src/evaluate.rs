@@ -212,8 +212,9 @@ impl Evaluator {
         Ok(checked)
     }
 
-    /// [`Evaluator::check`] but for the weights' finiteness.
-    fn check_shape<'a>(&self, batch: &Batch<'a>, out_len: usize) -> Result<Checked<'a>, BatchError> {
+    /// [`Evaluator::check`] but for the weights' finiteness: the weight block, the failure
+    /// flags and `out` against the domain, nothing read from the weights.
+    pub fn check_shape<'a>(&self, batch: &Batch<'a>, out_len: usize) -> Result<Checked<'a>, BatchError> {
         let n = self.domain.n_rovers();
         let per_team = self.team_len();
         if !batch.weights.len().is_multiple_of(per_team) {

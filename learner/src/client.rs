@@ -146,6 +146,17 @@ impl Client {
                 if h.status != 0 {
                     bail!("request rejected: {}", WireError::from_code(h.status));
                 }
+                // A success that does not answer every agent (a server from before the
+                // `EvaluationFailed` status answered a failed evaluation so) is not one.
+                let agents = u64::from(h.team_count) * u64::from(h.agents_per_team);
+                if h.team_count != teams || sample.payload().len() as u64 != agents {
+                    bail!(
+                        "the server answered request {request_id} with {} outcomes for {} teams of {} agents",
+                        sample.payload().len(),
+                        h.team_count,
+                        h.agents_per_team
+                    );
+                }
                 out.clear();
                 out.extend_from_slice(sample.payload());
                 return Ok(h);

@@ -5,7 +5,7 @@
 
 use std::sync::{Mutex, MutexGuard, PoisonError};
 
-use stepstone_evaluator::{Batch, Evaluator, Kernel, Scratch};
+use stepstone_evaluator::{Batch, BatchError, Evaluator, Kernel, Scratch};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
 /// Opens evaluation sessions, one per world.
@@ -124,8 +124,11 @@ impl Session for InProcessSession {
             self.evaluator.evaluate(&batch, out)?;
             return Ok(());
         }
-        // Checked first here, so a bad weight is named the same way whatever the tasks' order.
-        self.evaluator.check(&batch, out.len())?;
+        // The shape checked first, so that its errors name the whole batch, not a task's part.
+        // The weights' finiteness is checked on the way, by each task's kernel (a scan of the
+        // batch before took 1.7 ms of a 3000-team batch's 13 ms on one thread, the others
+        // waiting), and the first bad weight named after (see below).
+        self.evaluator.check_shape(&batch, out.len())?;
         // Lane groups handed out one at a time to as many tasks as the pool has threads, this
         // thread one of them (a batch waits for one wake-up fewer; it is often not one of the
         // pool's), each task in a scratch of its own that the next batch's task reuses. Whole
@@ -160,6 +163,12 @@ impl Session for InProcessSession {
             run(mine);
         });
         match failure.into_inner().unwrap_or_else(PoisonError::into_inner) {
+            // The first bad weight of the batch, whichever task found one first: the same error
+            // as one thread's, whatever the tasks' order.
+            Some(e @ BatchError::NonFinite { .. }) => {
+                let first = stepstone_evaluator::first_non_finite(weights);
+                Err(first.map_or(e, |k| BatchError::non_finite(k, self.evaluator.domain())).into())
+            }
             Some(e) => Err(e.into()),
             None => Ok(()),
         }
@@ -242,6 +251,13 @@ mod tests {
                         let mut bad = weights.clone();
                         bad[weights.len() - 5] = f32::NAN;
                         let want = one.evaluate(&bad, &failed, kind, &mut got).unwrap_err();
+                        let split_error = pool.install(|| split.evaluate(&bad, &failed, kind, &mut got)).unwrap_err();
+                        assert_eq!(format!("{split_error:#}"), format!("{want:#}"));
+                        // Bad weights in two groups, which two tasks may meet in either order:
+                        // the first of the batch is named.
+                        bad[16 * split.team_len() + 7] = f32::INFINITY;
+                        let want = one.evaluate(&bad, &failed, kind, &mut got).unwrap_err();
+                        assert!(format!("{want:#}").contains("team 16,"), "{want:#}");
                         let split_error = pool.install(|| split.evaluate(&bad, &failed, kind, &mut got)).unwrap_err();
                         assert_eq!(format!("{split_error:#}"), format!("{want:#}"));
                     }

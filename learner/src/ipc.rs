@@ -80,6 +80,13 @@ pub struct PoolOptions {
     /// fails at once: the trials running stop at their next step anyway. (A Slurm `scancel`
     /// signals every process of the job, the evaluators too.)
     pub stop: Option<Arc<AtomicBool>>,
+    /// Split every batch over the evaluators attached, in whole lane groups (a 30-team batch
+    /// to two evaluators as 16 and 14 teams), so that one batch at a time keeps every
+    /// evaluator busy: for `stepstone serve`, whose client sends one request at a time, and for
+    /// a run with fewer trials than evaluators. Without it a batch is split only where it
+    /// does not fit a sample, and several sessions keep the evaluators busy. The same results
+    /// either way: evaluation is a pure function of each lane group.
+    pub spread: bool,
 }
 
 impl PoolOptions {
@@ -95,6 +102,7 @@ impl PoolOptions {
             attach_timeout: Duration::from_secs(30),
             nice: SPAWNED_NICE,
             stop: None,
+            spread: false,
         }
     }
 
@@ -349,6 +357,35 @@ fn spawn(shared_options: &PoolOptions, names: &ServiceNames, core: Option<usize>
         cmd.arg("--core").arg(core.to_string());
     }
     cmd.spawn().with_context(|| format!("cannot start {:?}", cmd.get_program()))
+}
+
+/// The parts of a batch of `teams` teams of `team_len` weights and `n` rovers, as (first
+/// team, teams): no bigger than a sample, in whole lane groups of the kernel (but the last
+/// part), the groups shared out evenly, and with `spread` evaluators as many parts as a
+/// multiple of `spread` where the batch has the lane groups for them (30 teams to two
+/// evaluators as 16 and 14).
+fn parts_of(teams: usize, team_len: usize, n: usize, sizing: &Sizing, spread: usize) -> Vec<(usize, usize)> {
+    let lanes = stepstone_evaluator::kernel::LANES;
+    let largest = (sizing.max_batch_floats - n) / team_len;
+    if largest < lanes {
+        // Teams so big that a sample holds less than a lane group.
+        let largest = largest.max(1);
+        return (0..teams).step_by(largest).map(|s| (s, largest.min(teams - s))).collect();
+    }
+    let groups = teams.div_ceil(lanes);
+    let mut count = groups.div_ceil(largest / lanes);
+    if spread > 1 {
+        count = count.next_multiple_of(spread).min(groups);
+    }
+    let mut parts = Vec::with_capacity(count);
+    let mut first = 0;
+    for k in 0..count {
+        // The first `groups % count` parts a group more than the others.
+        let size = ((groups / count + usize::from(k < groups % count)) * lanes).min(teams - first);
+        parts.push((first, size));
+        first += size;
+    }
+    parts
 }
 
 impl ProcessPool {
@@ -795,7 +832,10 @@ impl PoolSession {
                 // 10.4 us over lines the other core read last, and read there in 9.2 us. The
                 // one batch of slack took the end-to-end bench's 2-over-1 from 1.60-1.77 to
                 // 1.80-1.89 in three pairs of runs.)
+                // Spread batches (`PoolOptions::spread`) go to the least loaded without the
+                // discount: a batch's parts, each to another evaluator.
                 let here = current_cpu();
+                let discount = usize::from(!shared.options.spread);
                 let queue = shared.options.sizing.queue;
                 let least = state
                     .evaluators
@@ -803,7 +843,7 @@ impl PoolSession {
                     .filter(|(_, attached)| attached.load + 1 < queue)
                     .min_by_key(|&(&pid, attached)| {
                         let local = here.is_some() && attached.core == here;
-                        (if local { attached.load.saturating_sub(1) } else { attached.load }, !local, pid)
+                        (if local { attached.load.saturating_sub(discount) } else { attached.load }, !local, pid)
                     })
                     .map(|(pid, _)| *pid);
                 if let Some(pid) = least {
@@ -913,10 +953,8 @@ impl PoolSession {
         if out.len() != teams * n || failed.len() != n {
             bail!("batch shape does not match the domain");
         }
-        // Parts no bigger than a sample, aligned to the kernel's lane groups.
-        let lanes = stepstone_evaluator::kernel::LANES;
-        let per_part = ((self.shared.options.sizing.max_batch_floats - n) / team_len / lanes * lanes).max(1);
-        let parts: Vec<(usize, usize)> = (0..teams).step_by(per_part).map(|s| (s, per_part.min(teams - s))).collect();
+        let spread = if self.shared.options.spread { self.shared.lock().evaluators.len() } else { 1 };
+        let parts = parts_of(teams, team_len, n, &self.shared.options.sizing, spread);
         let mut ids: Vec<u64> = Vec::with_capacity(parts.len());
         for &(start, count) in &parts {
             ids.push(self.submit(source, failed, kind, start, count)?);
@@ -1056,6 +1094,58 @@ impl Session for PoolSession {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Parts cover the batch in order, no bigger than a sample, in whole lane groups (but the
+    /// last) shared out evenly; spread over `e` evaluators, a batch has a multiple of `e` parts,
+    /// or one per lane group.
+    #[test]
+    fn parts_are_lane_groups_that_fit_a_sample_and_spread_evenly() {
+        let lanes = stepstone_evaluator::kernel::LANES;
+        let (n, team_len) = (12, 12 * 101);
+        for sample_teams in [1, 5, 16, 48, 432] {
+            let sizing = Sizing { max_batch_floats: sample_teams * team_len + n, ..DEFAULT_SIZING };
+            for teams in [0, 1, 15, 16, 17, 30, 40, 100, 431, 432, 433, 3000] {
+                let plain = parts_of(teams, team_len, n, &sizing, 1).len();
+                for spread in [1, 2, 3, 7] {
+                    let what = format!("{teams} teams, samples of {sample_teams}, {spread} evaluators");
+                    let parts = parts_of(teams, team_len, n, &sizing, spread);
+                    let mut next = 0;
+                    for &(first, size) in &parts {
+                        assert_eq!(first, next, "{what}: {parts:?}");
+                        assert!((1..=sample_teams).contains(&size), "{what}: {parts:?}");
+                        next += size;
+                    }
+                    assert_eq!(next, teams, "{what}: {parts:?}");
+                    if sample_teams < lanes {
+                        // Parts as big as a sample.
+                        assert_eq!(parts.len(), teams.div_ceil(sample_teams), "{what}: {parts:?}");
+                        continue;
+                    }
+                    assert!(parts.iter().all(|&(first, _)| first.is_multiple_of(lanes)), "{what}: {parts:?}");
+                    assert_eq!(plain, teams.div_ceil(lanes).div_ceil(sample_teams / lanes), "{what}");
+                    let groups = teams.div_ceil(lanes);
+                    if spread > 1 {
+                        let count = parts.len();
+                        assert!(count.is_multiple_of(spread) || count == groups, "{what}: {parts:?}");
+                        assert!(count >= plain, "{what}: {parts:?}");
+                    }
+                    // Even: but the last, the parts' groups at most one apart.
+                    if let Some((_, rest)) = parts.split_last() {
+                        let sizes = rest.iter().map(|&(_, size)| size / lanes);
+                        let (lo, hi) = (sizes.clone().min().unwrap_or(0), sizes.max().unwrap_or(0));
+                        assert!(hi - lo <= 1, "{what}: {parts:?}");
+                    }
+                }
+            }
+        }
+        // The standard batch over two evaluators: 16 + 14 teams; 3000 teams: 8 parts.
+        let sizing = DEFAULT_SIZING;
+        assert_eq!(parts_of(30, team_len, n, &sizing, 1), [(0, 30)]);
+        assert_eq!(parts_of(30, team_len, n, &sizing, 2), [(0, 16), (16, 14)]);
+        assert_eq!(parts_of(3000, team_len, n, &sizing, 1).len(), 7);
+        let spread = parts_of(3000, team_len, n, &sizing, 2);
+        assert_eq!(spread.iter().map(|&(_, size)| size).collect::<Vec<_>>(), [384, 384, 384, 384, 368, 368, 368, 360]);
+    }
 
     /// The streaming copy of big parts gives the plain copy's bits, whatever the destination's
     /// alignment and the length's remainder, and touches nothing past the part.

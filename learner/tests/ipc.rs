@@ -1145,16 +1145,23 @@ fn an_evaluator_started_by_hand_stops_cleanly_on_sighup() {
 #[test]
 fn batches_split_into_several_samples_equal_in_process_on_both_write_paths() {
     let _starts = starts();
+    for spread in [false, true] {
+        batches_split_into_parts_equal_in_process(spread);
+    }
+}
+
+/// Parts of at most 48 teams (sample size), so 100 teams go as 48 + 32 + 20 (or, spread over
+/// the two evaluator processes, 32 + 32 + 32 + 4); some rovers failed, so the flags travel too.
+fn batches_split_into_parts_equal_in_process(spread: bool) {
     use stepstone::eval::{Backend, InProcess};
     use stepstone_evaluator::Kernel;
-    // Parts of at most 48 teams (sample size), so 100 teams go as 48 + 48 + 4, over two
-    // evaluator processes; some rovers failed, so the flags travel too.
     let domain = Domain::from_toml("coupling = 3").unwrap();
     let team_len = domain.n_rovers() * domain.n_weights();
     let mut options = PoolOptions::new(2);
     options.executable = Some(evaluator_exe());
     options.kernel = Kernel::Portable;
     options.sizing = Sizing { max_batch_floats: 48 * team_len + domain.n_rovers(), ..DEFAULT_SIZING };
+    options.spread = spread;
     let pool = ProcessPool::start(options).unwrap();
     pool.wait_for_evaluators(2, Duration::from_secs(20)).unwrap();
     let teams = 100;
@@ -1167,8 +1174,10 @@ fn batches_split_into_several_samples_equal_in_process_on_both_write_paths() {
     let mut session = pool.open(&domain, 9).unwrap();
     // Copied from the caller's weights.
     let mut copied = vec![AgentOutcome::default(); teams * domain.n_rovers()];
+    let sent = pool.stats().batches;
     session.evaluate(&weights, &failed, RewardKind::Dpp, &mut copied).unwrap();
     assert_eq!(copied, local);
+    assert_eq!(pool.stats().batches - sent, if spread { 4 } else { 3 });
     // Written by a closure, as mutation writes offspring.
     let mut filled = vec![AgentOutcome::default(); teams * domain.n_rovers()];
     let mut fill = |first: usize, dst: &mut [f32]| dst.copy_from_slice(&weights[first * team_len..][..dst.len()]);

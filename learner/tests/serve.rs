@@ -138,6 +138,58 @@ fn a_dead_server_fails_the_waiting_client_quickly() {
     stepstone_shared::wire::remove_run_files(stepstone::ipc::files_of(&service));
 }
 
+/// A request the server accepted but cannot evaluate is answered with an error status, and
+/// the server says why in its log. Here its evaluator processes are killed and none can be
+/// started again (the executable it was given is gone). (The server answered such a request
+/// with status 0, which is success, and no outcomes: the Python client then read outcomes
+/// past the end of the sample.)
+#[test]
+fn a_request_the_server_cannot_evaluate_is_answered_with_an_error() {
+    let service = format!("rsfail-{}", std::process::id());
+    let dir = std::env::temp_dir().join(format!("stepstone-rsfail-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let exe = dir.join("stepstone-evaluator");
+    std::fs::copy(evaluator_exe(), &exe).unwrap();
+    let log = dir.join("server.log");
+    let child = Command::new(env!("CARGO_BIN_EXE_stepstone"))
+        .args(["serve", "--service", &service, "--seed", "9", "--workers", "2"])
+        .env("STEPSTONE_EVALUATOR", &exe)
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let server = Server(child);
+    let mut client = connect(&service);
+    let weights = vec![0.5f32; 3 * 12 * 101];
+    let mut out = Vec::new();
+    client.evaluate(&weights, RewardKind::Dpp, &mut out).unwrap();
+    assert_eq!(out.len(), 3 * 12);
+    std::fs::remove_file(&exe).unwrap();
+    let pid = server.0.id();
+    let children: Vec<i32> = std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .map(|task| std::fs::read_to_string(task.unwrap().path().join("children")).unwrap_or_default())
+        .collect::<Vec<_>>()
+        .join(" ")
+        .split_whitespace()
+        .map(|p| p.parse().unwrap())
+        .collect();
+    assert_eq!(children.len(), 2, "{children:?}");
+    for child in &children {
+        // SAFETY: a signal to our own child's children has no memory-safety preconditions.
+        unsafe { libc::kill(*child, libc::SIGKILL) };
+    }
+    let err = client.evaluate(&weights, RewardKind::Dpp, &mut out).unwrap_err().to_string();
+    assert!(err.contains("failed to evaluate"), "{err}");
+    // The server goes on: it answers the next request too, with the same error.
+    let err = client.evaluate(&weights, RewardKind::G, &mut out).unwrap_err().to_string();
+    assert!(err.contains("failed to evaluate"), "{err}");
+    drop(client);
+    drop(server);
+    let log = std::fs::read_to_string(&log).unwrap();
+    assert!(log.contains("none could be started again"), "{log}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// SIGHUP (the server's terminal closed) stops the server as Ctrl-C and SIGTERM do: it exits
 /// 0 with its evaluators stopped and no shared-memory file left, its own or its evaluators'.
 /// (SIGHUP's default ended it at once and left both.)

@@ -39,7 +39,7 @@ ERRORS = {
     5: "unknown world",
     6: "unknown reward kind",
     7: "the request does not fit the server's domain (rovers or weights per policy) or has too many teams",
-    0: "the server failed to evaluate the request",
+    8: "the server failed to evaluate the request (its log says why)",
 }
 
 
@@ -374,6 +374,16 @@ class Client:
                             )
                         raise RequestRejected(h.status, message)
                     count = h.team_count * h.agents_per_team
+                    # A success that does not answer every agent (a server from before status 8
+                    # answered a failed evaluation so) is not one, and its payload is too short
+                    # to copy `count` outcomes from.
+                    answered = sample.header.number_of_elements
+                    if h.team_count != teams or answered != count:
+                        sample.delete()
+                        raise StepstoneError(
+                            f"the server answered request {request_id} with {answered} outcomes"
+                            f" for {h.team_count} teams of {h.agents_per_team} agents"
+                        )
                     outcomes = np.empty(count, dtype=OUTCOME_DTYPE)
                     if count:
                         # Copy exactly `count` outcomes (0.10.0's memory view of a slice is too long).

@@ -5,6 +5,7 @@ against a real `stepstone score --lines`."""
 import json
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -42,11 +43,12 @@ def remove_files(service: str) -> None:
         path.unlink(missing_ok=True)
 
 
-def start_server(service: str, domain: pathlib.Path, seed: int = 3, more=()):
+def start_server(service: str, domain: pathlib.Path, seed: int = 3, more=(), env=None):
     proc = subprocess.Popen(
         [stepstone_binary(), "serve", "--service", service, "--domain", str(domain), "--seed", str(seed), "--workers", "2", *more],
         stderr=subprocess.PIPE,
         text=True,
+        env=env,
     )
     line = proc.stderr.readline()
     assert "serving" in line, line
@@ -120,6 +122,37 @@ def test_bad_requests_get_errors_and_the_server_keeps_serving(server):
             client.evaluate(good, reward="E")
         assert client.evaluate(good)["G"].shape == (2, client.agents)
     assert proc.poll() is None
+
+
+def test_a_request_the_server_cannot_evaluate_raises(tmp_path):
+    """A request the server accepted but cannot evaluate (its evaluator processes killed, and
+    none can be started again: the executable it was given is gone) raises with status 8. (The
+    server answered such a request with status 0 and no outcomes, and the client copied
+    outcomes from past the end of the sample.)"""
+    domain = tmp_path / "domain.toml"
+    domain.write_text(DOMAIN)
+    exe = tmp_path / "stepstone-evaluator"
+    shutil.copy(pathlib.Path(stepstone_binary()).parent / "stepstone-evaluator", exe)
+    service = f"pyfail-{os.getpid()}-{time.monotonic_ns() % 100000}"
+    proc = start_server(service, domain, env={**os.environ, "STEPSTONE_EVALUATOR": str(exe)})
+    try:
+        with Client(service) as client:
+            weights = np.zeros((3, client.agents, client.weights_per_agent), dtype=np.float32)
+            assert client.evaluate(weights)["G"].shape == (3, client.agents)
+            exe.unlink()
+            tasks = pathlib.Path(f"/proc/{proc.pid}/task")
+            children = " ".join((task / "children").read_text() for task in tasks.iterdir()).split()
+            assert len(children) == 2, children
+            for child in children:
+                os.kill(int(child), signal.SIGKILL)
+            for reward in ("Dpp", "G"):
+                with pytest.raises(RequestRejected, match="failed to evaluate") as rejected:
+                    client.evaluate(weights, reward=reward)
+                assert rejected.value.code == 8
+        assert proc.poll() is None
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
 
 
 def test_many_clients_each_answered_in_order(server):

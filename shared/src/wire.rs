@@ -119,6 +119,12 @@ pub enum WireError {
     BadKind = 6,
     #[error("the batch does not fit the world's domain (rovers or weights per policy) or has too many teams")]
     WrongShape = 7,
+    /// A request the server accepted but could not evaluate (its evaluator processes gone and
+    /// none could be started again, say); the server's log says why.
+    #[error("the server failed to evaluate the request (its log says why)")]
+    EvaluationFailed = 8,
+    /// What [`WireError::from_code`] makes of a code it does not know. Never sent: 0 is a
+    /// response's success status.
     #[error("unknown error")]
     Unknown = 0,
 }
@@ -126,7 +132,7 @@ pub enum WireError {
 impl WireError {
     pub fn from_code(code: u32) -> WireError {
         use WireError::*;
-        [BadMagic, BadVersion, BadSize, NonFinite, UnknownWorld, BadKind, WrongShape]
+        [BadMagic, BadVersion, BadSize, NonFinite, UnknownWorld, BadKind, WrongShape, EvaluationFailed]
             .into_iter()
             .find(|e| *e as u32 == code)
             .unwrap_or(Unknown)

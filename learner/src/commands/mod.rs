@@ -165,7 +165,8 @@ impl EvaluationPlan {
     }
 
     /// Starts the backend: in-process (`parallel_teams` splits batches over threads), or a
-    /// pool of pinned evaluator processes on `service`. `stop` is the run's stop flag, when it
+    /// pool of pinned evaluator processes on `service` (`parallel_teams` splits batches over
+    /// the processes: [`crate::ipc::PoolOptions::spread`]). `stop` is the run's stop flag, when it
     /// has one (see [`crate::ipc::PoolOptions::stop`]).
     pub fn start(
         &self,
@@ -189,6 +190,8 @@ impl EvaluationPlan {
         options.service = service;
         options.kernel = self.kernel;
         options.stop = stop;
+        // One batch at a time over every evaluator, as in-process over every thread.
+        options.spread = parallel_teams;
         let pool = crate::ipc::ProcessPool::start(options).map_err(|e| Failure::runtime(format!("{e:#}")))?;
         pool.wait_for_evaluators(processes, std::time::Duration::from_secs(20))
             .map_err(|e| Failure::runtime(format!("{e:#}")))?;
