@@ -143,6 +143,11 @@ enum Pending {
     Done(Vec<AgentOutcome>),
     Lost,
     Failed(WireError),
+    /// Sent to `target` for a session that has stopped waiting (another part of its batch
+    /// failed): the result is dropped when it comes, and the evaluator's load counted down.
+    Abandoned {
+        target: u32,
+    },
 }
 
 /// An attached evaluator: its inbox's ports on the learner's side.
@@ -503,6 +508,12 @@ impl ProcessPool {
         Ok(())
     }
 
+    /// Batches sent and not answered yet, or answered and not taken yet by their session (for
+    /// tests: a pool with no session evaluating has none).
+    pub fn pending(&self) -> usize {
+        self.shared.lock().pending.len()
+    }
+
     pub fn stats(&self) -> TransportStats {
         TransportStats {
             batches: self.shared.sent.load(Ordering::Relaxed),
@@ -616,7 +627,13 @@ fn drain(shared: &Shared) -> Result<(), String> {
             }
             Some(ResultKind::Bye) => lose_evaluator(&mut state, h.evaluator),
             Some(kind @ (ResultKind::Outcomes | ResultKind::Error)) => {
-                if let Some(&Pending::Waiting { target }) = state.pending.get(&h.batch_id) {
+                if let Some(&Pending::Abandoned { target }) = state.pending.get(&h.batch_id) {
+                    state.pending.remove(&h.batch_id);
+                    if let Some(attached) = state.evaluators.get_mut(&target) {
+                        attached.load = attached.load.saturating_sub(1);
+                    }
+                    // Senders waiting for room see it (`notify_all` below).
+                } else if let Some(&Pending::Waiting { target }) = state.pending.get(&h.batch_id) {
                     let done = if kind == ResultKind::Outcomes {
                         let mut outcomes = state.spare_results.pop().unwrap_or_default();
                         outcomes.clear();
@@ -647,11 +664,12 @@ fn drain(shared: &Shared) -> Result<(), String> {
     }
 }
 
-/// Marks an evaluator's batches lost and forgets it.
+/// Marks an evaluator's batches lost and forgets it (and the abandoned ones it had).
 fn lose_evaluator(state: &mut State, pid: u32) {
     if state.evaluators.remove(&pid).is_none() {
         return;
     }
+    state.pending.retain(|_, pending| !matches!(pending, Pending::Abandoned { target } if *target == pid));
     for pending in state.pending.values_mut() {
         if let Pending::Waiting { target } = pending
             && *target == pid
@@ -956,7 +974,41 @@ impl PoolSession {
         let spread = if self.shared.options.spread { self.shared.lock().evaluators.len() } else { 1 };
         let parts = parts_of(teams, team_len, n, &self.shared.options.sizing, spread);
         let mut ids: Vec<u64> = Vec::with_capacity(parts.len());
-        for &(start, count) in &parts {
+        let result = self.send_and_collect(&parts, &mut ids, source, failed, kind, out);
+        if result.is_err() {
+            // The parts still out, or in but not taken: their results would wait in `pending`
+            // for ever, and their evaluators' loads never be counted down.
+            let mut state = self.shared.lock();
+            for id in &ids {
+                match state.pending.get(id) {
+                    Some(&Pending::Waiting { target }) => {
+                        state.pending.insert(*id, Pending::Abandoned { target });
+                    }
+                    Some(Pending::Done(_) | Pending::Failed(_) | Pending::Lost) => {
+                        if let Some(Pending::Done(outcomes)) = state.pending.remove(id) {
+                            state.spare_results.push(outcomes);
+                        }
+                    }
+                    Some(Pending::Abandoned { .. }) | None => {}
+                }
+            }
+        }
+        result
+    }
+
+    /// Sends `parts` of a batch (their ids into `ids`, as they go), and collects their results
+    /// into `out`; lost parts are sent again.
+    fn send_and_collect(
+        &mut self,
+        parts: &[(usize, usize)],
+        ids: &mut Vec<u64>,
+        source: &mut Teams<'_, '_>,
+        failed: &[bool],
+        kind: RewardKind,
+        out: &mut [AgentOutcome],
+    ) -> anyhow::Result<()> {
+        let n = self.domain.n_rovers();
+        for &(start, count) in parts {
             ids.push(self.submit(source, failed, kind, start, count)?);
         }
         let mut remaining = parts.len();
@@ -1016,7 +1068,7 @@ impl PoolSession {
                             state.pending.remove(id);
                             resend.push(k);
                         }
-                        Some(Pending::Waiting { .. }) | None => {}
+                        Some(Pending::Waiting { .. } | Pending::Abandoned { .. }) | None => {}
                     }
                 }
                 if let Some(e) = &state.dispatcher_error {

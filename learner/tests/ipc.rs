@@ -1195,6 +1195,14 @@ fn batches_split_into_parts_equal_in_process(spread: bool) {
     assert_eq!(err, "weights: team 57, rover 4, weight 9 is not finite");
     let local_err = local_backend.open(&domain, 9).unwrap().evaluate(&bad, &failed, RewardKind::Dpp, &mut local);
     assert_eq!(local_err.unwrap_err().to_string(), err);
+    // The other parts' results, which come after the error, are dropped as they come, and
+    // their evaluators' loads counted down: after many such batches (more than the inboxes
+    // hold) nothing is left over and the next batch goes through.
+    for _ in 0..12 {
+        session.evaluate(&bad, &failed, RewardKind::Dpp, &mut copied).unwrap_err();
+    }
+    wait_for("the abandoned parts' results", Duration::from_secs(20), || pool.pending() == 0);
     session.evaluate(&weights, &failed, RewardKind::Dpp, &mut copied).unwrap();
     assert_eq!(copied, filled);
+    assert_eq!(pool.pending(), 0);
 }
