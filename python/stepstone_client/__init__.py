@@ -359,8 +359,20 @@ class Client:
         while True:
             sample = self._subscriber.receive()
             while sample is not None:
-                h = ResponseHeader.from_address(sample.user_header_ptr)
+                # A copy of the header: the sample is released before anything is raised (an
+                # exception's traceback, kept by the caller, would keep it, and with it the
+                # client's node, alive after `close`).
+                h = ResponseHeader.from_buffer_copy(ResponseHeader.from_address(sample.user_header_ptr))
                 if h.client_id == self.client_id and h.request_id == request_id:
+                    count = h.team_count * h.agents_per_team
+                    answered = sample.header.number_of_elements
+                    answers = h.magic == MAGIC and h.version == VERSION and h.status == 0
+                    answers = answers and h.team_count == teams and answered == count
+                    outcomes = np.empty(count if answers else 0, dtype=OUTCOME_DTYPE)
+                    if answers and count:
+                        # Copy exactly `count` outcomes (0.10.0's memory view of a slice is too long).
+                        ctypes.memmove(outcomes.ctypes.data, sample.payload_ptr, count * OUTCOME_DTYPE.itemsize)
+                    sample.delete()
                     if h.magic != MAGIC:
                         raise StepstoneError("the server answered with a wrong magic number")
                     if h.version != VERSION:
@@ -373,24 +385,15 @@ class Client:
                                 f" {self.agents} x {self.weights_per_agent}"
                             )
                         raise RequestRejected(h.status, message)
-                    count = h.team_count * h.agents_per_team
                     # A success that does not answer every agent (a server from before status 8
                     # answered a failed evaluation so) is not one, and its payload is too short
                     # to copy `count` outcomes from.
-                    answered = sample.header.number_of_elements
                     if h.team_count != teams or answered != count:
-                        sample.delete()
                         raise StepstoneError(
                             f"the server answered request {request_id} with {answered} outcomes"
                             f" for {h.team_count} teams of {h.agents_per_team} agents"
                         )
-                    outcomes = np.empty(count, dtype=OUTCOME_DTYPE)
-                    if count:
-                        # Copy exactly `count` outcomes (0.10.0's memory view of a slice is too long).
-                        ctypes.memmove(outcomes.ctypes.data, sample.payload_ptr, count * OUTCOME_DTYPE.itemsize)
-                    header = ResponseHeader.from_buffer_copy(h)
-                    sample.delete()
-                    return header, outcomes
+                    return h, outcomes
                 sample.delete()
                 sample = self._subscriber.receive()
             now = time.monotonic()

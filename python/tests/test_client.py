@@ -153,6 +153,11 @@ def test_a_request_the_server_cannot_evaluate_raises(tmp_path):
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=10)
+    # The client released the rejected answers' samples before raising: `rejected` (its
+    # traceback) kept the last one, and with it the client's node, which left the service's
+    # node counter behind once the server had gone.
+    assert rejected.value.code == 8
+    assert not files_of(service), files_of(service)
 
 
 def test_many_clients_each_answered_in_order(server):
