@@ -980,16 +980,12 @@ impl PoolSession {
             // for ever, and their evaluators' loads never be counted down.
             let mut state = self.shared.lock();
             for id in &ids {
-                match state.pending.get(id) {
-                    Some(&Pending::Waiting { target }) => {
+                match state.pending.remove(id) {
+                    Some(Pending::Waiting { target } | Pending::Abandoned { target }) => {
                         state.pending.insert(*id, Pending::Abandoned { target });
                     }
-                    Some(Pending::Done(_) | Pending::Failed(_) | Pending::Lost) => {
-                        if let Some(Pending::Done(outcomes)) = state.pending.remove(id) {
-                            state.spare_results.push(outcomes);
-                        }
-                    }
-                    Some(Pending::Abandoned { .. }) | None => {}
+                    Some(Pending::Done(outcomes)) => state.spare_results.push(outcomes),
+                    Some(Pending::Failed(_) | Pending::Lost) | None => {}
                 }
             }
         }
