@@ -281,8 +281,86 @@ impl Population {
 
 /// Epsilon-greedy selection of `k` of the members with fitness `fitness` (SPEC section 5):
 /// `k` times, with probability `1 - epsilon` the fittest remaining member (the lowest index
-/// among ties), else a uniformly random remaining one.
+/// among ties), else a uniformly random remaining one. The same picks, and the same draws from
+/// `rng`, as [`select_scan`], which it is tested against.
+///
+/// The members are ranked once (fitness down, index up: a count per member of those ahead of
+/// it, compares without a branch), so a greedy pick is the next member in rank order still
+/// remaining, where the scan looked for the fittest of the remaining ones at every pick (its
+/// running maximum's branch went either way at random: about a tenth of the learner's own time).
+/// Pools of more than 64 members, or with a NaN fitness (which the scan's compares treat in a
+/// way of their own), go to the scan.
 pub fn select(fitness: &[f32], k: usize, epsilon: f64, rng: &mut impl rand::Rng) -> Vec<usize> {
+    let n = fitness.len();
+    if n > 64 || fitness.iter().any(|f| f.is_nan()) {
+        return select_scan(fitness, k, epsilon, rng);
+    }
+    let order = ranks(fitness);
+    // Bit `m`: member `m` remains.
+    let mut remaining = if n == 64 { u64::MAX } else { (1 << n) - 1 };
+    let mut next = 0;
+    let picks = k.min(n);
+    let mut chosen = Vec::with_capacity(picks);
+    for left in (n - picks + 1..=n).rev() {
+        let pick = if rng.random::<f64>() < 1.0 - epsilon {
+            while remaining & 1 << order[next] == 0 {
+                next += 1;
+            }
+            order[next] as usize
+        } else {
+            // The `r`-th remaining member in index order, as the scan's list of them has it.
+            let mut rest = remaining;
+            for _ in 0..rng.random_range(0..left) {
+                rest &= rest - 1;
+            }
+            rest.trailing_zeros() as usize
+        };
+        remaining &= !(1 << pick);
+        chosen.push(pick);
+    }
+    chosen
+}
+
+/// `order[r]`: the member of rank `r` (fitness down, index up) of at most 64 members, none
+/// NaN. Ahead of member `i` are the fitter members and the equally fit ones of lower index;
+/// their count is its rank. Each member in turn is compared with all of them at once, so the
+/// counts are whole vectors (with AVX2 where the CPU has it) of a fixed width, 32 or 64, the
+/// places past the members unused.
+fn ranks(fitness: &[f32]) -> [u8; 64] {
+    #[inline(always)]
+    fn count<const W: usize>(fitness: &[f32]) -> [u8; 64] {
+        let mut f = [0.0f32; W];
+        f[..fitness.len()].copy_from_slice(fitness);
+        let index: [u32; W] = std::array::from_fn(|i| i as u32);
+        let mut ahead = [0u32; W];
+        for (j, &g) in fitness.iter().enumerate() {
+            for ((ahead, &f), &i) in ahead.iter_mut().zip(&f).zip(&index) {
+                *ahead += u32::from((g > f) | ((g == f) & ((j as u32) < i)));
+            }
+        }
+        let mut order = [0u8; 64];
+        for (i, &rank) in ahead[..fitness.len()].iter().enumerate() {
+            order[rank as usize] = i as u8;
+        }
+        order
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn count_avx2<const W: usize>(fitness: &[f32]) -> [u8; 64] {
+        count::<W>(fitness)
+    }
+    debug_assert!(fitness.len() <= 64);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 checked just above.
+        return unsafe { if fitness.len() <= 32 { count_avx2::<32>(fitness) } else { count_avx2::<64>(fitness) } };
+    }
+    if fitness.len() <= 32 { count::<32>(fitness) } else { count::<64>(fitness) }
+}
+
+/// [`select`] the plain way, a scan of the remaining members for the fittest at every greedy
+/// pick: the reference.
+pub fn select_scan(fitness: &[f32], k: usize, epsilon: f64, rng: &mut impl rand::Rng) -> Vec<usize> {
     let mut remaining: Vec<usize> = (0..fitness.len()).collect();
     let mut chosen = Vec::with_capacity(k);
     for _ in 0..k.min(fitness.len()) {

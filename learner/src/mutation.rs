@@ -145,15 +145,19 @@ mod ahead {
                 _mm256_set_epi64x(s[3][w] as i64, s[2][w] as i64, s[1][w] as i64, s[0][w] as i64)
             };
             let (mut s0, mut s1, mut s2, mut s3) = (word(0), word(1), word(2), word(3));
-            // `x >> 11 < threshold` as a signed compare: both sides are below 2^53.
-            let threshold = _mm256_set1_epi64x(rate.threshold as i64);
-            let one = _mm256_set1_epi64x(1);
+            // `x >> 11 < threshold` is `x < threshold << 11`, unsigned: a signed compare with
+            // both sides' sign bits flipped. It saves a shift per draw, and so does building the
+            // masks by doubling and adding, last draw lowest: Zen 2 has one pipe for vector
+            // shifts, and they set the pace (7 a draw were 7 cycles a draw). `threshold` is at
+            // most 2^53; at 2^53 (every draw) the bound wraps and the masks are set below.
+            let sign = _mm256_set1_epi64x(i64::MIN);
+            let bound = _mm256_set1_epi64x(rate.threshold.wrapping_shl(11) as i64 ^ i64::MIN);
             let mut masks = [_mm256_setzero_si256(); 2];
             // Each half's mask in a register of its own (indexed by `i / 64` it lived in memory,
             // a store and a load per draw).
             for (draws, mask) in self.draws.chunks_exact_mut(64).zip(&mut masks) {
                 let mut acc = _mm256_setzero_si256();
-                for (i, out) in draws.iter_mut().enumerate() {
+                for out in draws.iter_mut() {
                     let sum = _mm256_add_epi64(s0, s3);
                     let x = _mm256_add_epi64(
                         _mm256_or_si256(_mm256_slli_epi64::<23>(sum), _mm256_srli_epi64::<41>(sum)),
@@ -168,8 +172,9 @@ mod ahead {
                     s3 = _mm256_or_si256(_mm256_slli_epi64::<45>(s3), _mm256_srli_epi64::<19>(s3));
                     // SAFETY: `out` is four `u64`s, 32 bytes (an unaligned store).
                     unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), x) };
-                    let hit = _mm256_and_si256(_mm256_cmpgt_epi64(threshold, _mm256_srli_epi64::<11>(x)), one);
-                    acc = _mm256_or_si256(acc, _mm256_sll_epi64(hit, _mm_cvtsi32_si128(i as i32)));
+                    // All ones where the draw mutates: `2 acc - hit` is `2 acc + 1` there.
+                    let hit = _mm256_cmpgt_epi64(bound, _mm256_xor_si256(x, sign));
+                    acc = _mm256_sub_epi64(_mm256_add_epi64(acc, acc), hit);
                 }
                 *mask = acc;
             }
@@ -178,8 +183,10 @@ mod ahead {
                 // SAFETY: `m[h]` is four `u64`s.
                 unsafe { _mm256_storeu_si256(m[h].as_mut_ptr().cast(), *mask) };
             }
+            let every = rate.threshold >= 1 << 53;
             for (lane, mask) in self.masks.iter_mut().enumerate() {
-                *mask = [m[0][lane], m[1][lane]];
+                // Draw `i` of a half at bit `i`.
+                *mask = if every { [u64::MAX; 2] } else { [m[0][lane].reverse_bits(), m[1][lane].reverse_bits()] };
             }
             let mut s = [[0u64; 4]; 4];
             for (w, v) in [s0, s1, s2, s3].into_iter().enumerate() {

@@ -4,7 +4,7 @@
 use std::sync::{Arc, Mutex};
 
 use rand::{RngExt, SeedableRng};
-use stepstone::ccea::{CceaParams, FailurePlan, Population, Trial, failing_rovers, select};
+use stepstone::ccea::{CceaParams, FailurePlan, Population, Trial, failing_rovers, select, select_scan};
 use stepstone::eval::Session;
 use stepstone_evaluator::{Trajectory, World};
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
@@ -210,6 +210,37 @@ fn parents_are_the_survivors_generation_after_generation() {
                 assert_eq!(&bits(pop.parent(m, j)), parent, "generation {g}: parent {m} of pool {j}");
             }
         }
+    }
+}
+
+/// The ranked selection picks as the scan does, with the same draws: pools from empty to past
+/// the ranked path's 64 members, fitness with ties (zeros of both signs among them),
+/// infinities and, in some pools, NaNs (the scan then), every `k` up to more than the pool,
+/// epsilon from never to always random.
+#[test]
+fn ranked_selection_picks_as_the_scan() {
+    let mut cases = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(11);
+    let palette = [-1.0, -0.0, 0.0, 0.5, 1.0, 3.0, f32::INFINITY, f32::NEG_INFINITY];
+    for case in 0..4000u64 {
+        let n = cases.random_range(0..=70usize);
+        let nan = case % 7 == 0;
+        let fitness: Vec<f32> = (0..n)
+            .map(|_| match cases.random_range(0..10) {
+                0 if nan => f32::NAN,
+                0..=5 => palette[cases.random_range(0..palette.len())],
+                _ => cases.random::<f32>(),
+            })
+            .collect();
+        let k = cases.random_range(0..=n + 1);
+        let epsilon = [0.0, 0.1, 0.5, 1.0][case as usize % 4];
+        let mut a = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(case);
+        let mut b = a.clone();
+        assert_eq!(
+            select(&fitness, k, epsilon, &mut a),
+            select_scan(&fitness, k, epsilon, &mut b),
+            "case {case}: {k} of {fitness:?}, epsilon {epsilon}"
+        );
+        assert_eq!(a.random::<u64>(), b.random::<u64>(), "case {case}: the draws taken");
     }
 }
 
