@@ -9,7 +9,9 @@
 //! that mutate; each child then jumps from one mutated weight to the next, and its normal
 //! draws read the same buffer (then the generator itself, past its end). One draw per weight
 //! is most of the mutation's time: writing a standard generation's 30 teams took 330 ns per
-//! child one child at a time, 230 ns with four together (AMD EPYC, Zen 3).
+//! child one child at a time, 230 ns with four together (AMD EPYC, Zen 3); on Zen 2, with
+//! two vector shifts fewer per draw ahead, `mutate_all` takes 163 ns a child, the reference
+//! 280 (`benches/README.md`, thirtieth session).
 
 use rand_distr::{Distribution, Normal};
 use stepstone_shared::rng::{Stream, stream_rng};
@@ -148,7 +150,7 @@ mod ahead {
             // `x >> 11 < threshold` is `x < threshold << 11`, unsigned: a signed compare with
             // both sides' sign bits flipped. It saves a shift per draw, and so does building the
             // masks by doubling and adding, last draw lowest: Zen 2 has one pipe for vector
-            // shifts, and they set the pace (7 a draw were 7 cycles a draw). `threshold` is at
+            // shifts, and they set the pace (7 per draw ran at 7 cycles a draw). `threshold` is at
             // most 2^53; at 2^53 (every draw) the bound wraps and the masks are set below.
             let sign = _mm256_set1_epi64x(i64::MIN);
             let bound = _mm256_set1_epi64x(rate.threshold.wrapping_shl(11) as i64 ^ i64::MIN);
