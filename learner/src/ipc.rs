@@ -627,34 +627,39 @@ fn drain(shared: &Shared) -> Result<(), String> {
             }
             Some(ResultKind::Bye) => lose_evaluator(&mut state, h.evaluator),
             Some(kind @ (ResultKind::Outcomes | ResultKind::Error)) => {
-                if let Some(&Pending::Abandoned { target }) = state.pending.get(&h.batch_id) {
-                    state.pending.remove(&h.batch_id);
-                    if let Some(attached) = state.evaluators.get_mut(&target) {
-                        attached.load = attached.load.saturating_sub(1);
+                match state.pending.get(&h.batch_id) {
+                    Some(&Pending::Abandoned { target }) => {
+                        state.pending.remove(&h.batch_id);
+                        if let Some(attached) = state.evaluators.get_mut(&target) {
+                            attached.load = attached.load.saturating_sub(1);
+                        }
+                        // Senders waiting for room see it (`notify_all` below).
                     }
-                    // Senders waiting for room see it (`notify_all` below).
-                } else if let Some(&Pending::Waiting { target }) = state.pending.get(&h.batch_id) {
-                    let done = if kind == ResultKind::Outcomes {
-                        let mut outcomes = state.spare_results.pop().unwrap_or_default();
-                        outcomes.clear();
-                        outcomes.extend_from_slice(sample.payload());
-                        Pending::Done(outcomes)
-                    } else {
-                        Pending::Failed(WireError::from_code(h.error))
-                    };
-                    state.pending.insert(h.batch_id, done);
-                    let mut was_full = false;
-                    if let Some(attached) = state.evaluators.get_mut(&target) {
-                        was_full = attached.load + 1 >= shared.options.sizing.queue;
-                        attached.load = attached.load.saturating_sub(1);
+                    Some(&Pending::Waiting { target }) => {
+                        let done = if kind == ResultKind::Outcomes {
+                            let mut outcomes = state.spare_results.pop().unwrap_or_default();
+                            outcomes.clear();
+                            outcomes.extend_from_slice(sample.payload());
+                            Pending::Done(outcomes)
+                        } else {
+                            Pending::Failed(WireError::from_code(h.error))
+                        };
+                        state.pending.insert(h.batch_id, done);
+                        let mut was_full = false;
+                        if let Some(attached) = state.evaluators.get_mut(&target) {
+                            was_full = attached.load + 1 >= shared.options.sizing.queue;
+                            attached.load = attached.load.saturating_sub(1);
+                        }
+                        drop(state);
+                        // Senders waiting for room (they wait only when every inbox is full),
+                        // when this one was.
+                        if was_full {
+                            shared.changed.notify_all();
+                        }
+                        continue;
                     }
-                    drop(state);
-                    // Senders waiting for room (they wait only when every inbox is full),
-                    // when this one was.
-                    if was_full {
-                        shared.changed.notify_all();
-                    }
-                    continue;
+                    // Answered or lost already, or not ours: nothing to record.
+                    _ => {}
                 }
             }
             None => {}
