@@ -46,11 +46,16 @@ fn mutation(c: &mut Criterion) {
     g.finish();
 }
 
+/// A fitness for every member of every pool, the same in each bench.
+fn pool_fitness() -> Vec<Vec<f32>> {
+    let mut rng = stream_rng(2, Stream::Init, 0);
+    (0..POOLS).map(|_| (0..2 * PARENTS).map(|_| rng.random::<f32>()).collect()).collect()
+}
+
 /// A generation's selections (15 of 30 in each of 12 pools, epsilon 0.1): the ranked `select`
 /// against the reference scan, the same picks.
 fn selection(c: &mut Criterion) {
-    let mut rng = stream_rng(2, Stream::Init, 0);
-    let fitness: Vec<Vec<f32>> = (0..POOLS).map(|_| (0..2 * PARENTS).map(|_| rng.random::<f32>()).collect()).collect();
+    let fitness = pool_fitness();
     let mut g = c.benchmark_group("learner/selection");
     g.throughput(Throughput::Elements(POOLS as u64));
     let mut generation = 0u64;
@@ -77,8 +82,7 @@ fn generation(c: &mut Criterion) {
     let mut population = Population::random(1, POOLS, WEIGHTS, PARENTS, 0.1, 1.0);
     let mut order = Vec::new();
     let mut batch = vec![0.0f32; 2 * PARENTS * POOLS * WEIGHTS];
-    let mut rng = stream_rng(2, Stream::Init, 0);
-    let fitness: Vec<Vec<f32>> = (0..POOLS).map(|_| (0..2 * PARENTS).map(|_| rng.random::<f32>()).collect()).collect();
+    let fitness = pool_fitness();
     let mut g = c.benchmark_group("learner/generation");
     g.throughput(Throughput::Elements(1));
     let mut generation = 0u32;
