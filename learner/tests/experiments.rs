@@ -343,3 +343,62 @@ fn a_closed_stderr_does_not_stop_a_run() {
     assert_eq!(child.wait().unwrap().code(), Some(2));
     let _ = std::fs::remove_dir_all(&base);
 }
+
+/// The files of `dir` named `files` against those of `expected`, byte for byte; a failure
+/// names the first differing line.
+fn assert_same_files(dir: &Path, expected: &Path, files: &[&str], regenerate: &str) {
+    for file in files {
+        let (got, want) = (read(dir, file), read(expected, file));
+        if got != want {
+            let line = got
+                .lines()
+                .zip(want.lines())
+                .position(|(a, b)| a != b)
+                .unwrap_or(got.lines().count().min(want.lines().count()));
+            panic!(
+                "{file} differs from {} at line {}:\n  got  {:?}\n  want {:?}\nIf the change of results is meant: {regenerate}",
+                expected.join(file).display(),
+                line + 1,
+                got.lines().nth(line).unwrap_or("(end)"),
+                want.lines().nth(line).unwrap_or("(end)"),
+            );
+        }
+    }
+}
+
+/// `results/fig4.2`, committed, is what `stepstone run fig4.2` writes today, bit for bit
+/// (the stateless domain: the seed streams, the Monte Carlo learners, the statistics and the
+/// writers; a second in this profile). The rover folders take minutes each; the golden runs
+/// below pin that path.
+#[test]
+fn committed_fig4_2_is_reproduced_bit_for_bit() {
+    let dir = temp("fig4.2");
+    let out = stepstone(&["run", "fig4.2", "--no-plots", "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let committed = Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/fig4.2");
+    let again = "rerun every committed folder (`scripts/reproduce.sh`), not only this one";
+    assert_same_files(&dir, &committed, &["mean_curves.csv", "summary.json"], again);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Short rover runs with the exact kernel against the files in `tests/golden` (see its
+/// README): the world, the rollout, G, D and D++ of one type and of three, rover failures,
+/// mutation, team shuffles and selection, and the champion's paths, bit for bit on any
+/// machine.
+#[test]
+fn golden_rover_runs_are_reproduced_bit_for_bit() {
+    let golden = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden");
+    for (name, files) in [
+        ("rover-failures", &["curves.csv", "summary.json", "paths.json"][..]),
+        ("rover-types", &["curves.csv", "summary.json"][..]),
+    ] {
+        let dir = temp(name);
+        let experiment = golden.join(format!("{name}.toml"));
+        let args = ["run", experiment.to_str().unwrap(), "--kernel", "portable", "--in-process", "--no-plots", "--out"];
+        let out = stepstone(&[&args[..], &[dir.to_str().unwrap()]].concat());
+        assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+        let again = format!("regenerate tests/golden/{name}/ as tests/golden/README.md says");
+        assert_same_files(&dir, &golden.join(name), files, &again);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -92,3 +92,40 @@ impl AgentOutcome {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_and_wire_codes_go_both_ways() {
+        let names: Vec<&str> = RewardKind::ALL.iter().map(|k| k.name()).collect();
+        assert_eq!(names, ["G", "D", "Dpp"]);
+        // The codes are on the wire: other processes (and the Python client) rely on them.
+        let codes: Vec<u32> = RewardKind::ALL.iter().map(|k| k.code()).collect();
+        assert_eq!(codes, [0, 1, 2]);
+        for kind in RewardKind::ALL {
+            assert_eq!(RewardKind::from_code(kind.code()), Some(kind));
+            assert_eq!(RewardKind::from_name(kind.name()), Some(kind));
+        }
+        assert_eq!(RewardKind::from_code(3), None);
+        assert_eq!(RewardKind::from_name("dpp"), None);
+        assert_eq!(RewardKind::from_name(""), None);
+    }
+
+    /// SPEC section 3: G one call, D two, D++ `c_i + 3`.
+    #[test]
+    fn logical_calls_to_g_are_the_specs() {
+        for c in [0, 1, 2, 7] {
+            assert_eq!(RewardKind::G.logical_g_calls(c), 1);
+            assert_eq!(RewardKind::D.logical_g_calls(c), 2);
+            assert_eq!(RewardKind::Dpp.logical_g_calls(c), c + 3);
+        }
+    }
+
+    #[test]
+    fn the_reward_of_each_kind() {
+        let o = AgentOutcome { g: 1.5, d: -0.25, dpp: 2.0, c: 1, g_calls: 4, g_computed: 3 };
+        assert_eq!([RewardKind::G, RewardKind::D, RewardKind::Dpp].map(|k| o.reward(k)), [1.5, -0.25, 2.0]);
+    }
+}

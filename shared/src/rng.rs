@@ -85,6 +85,26 @@ mod tests {
         assert_ne!(trial_seed(1, 0), trial_seed(1, 1));
     }
 
+    /// `mix64` is SplitMix64's output function: `mix64(s)` is the first output of SplitMix64
+    /// seeded `s` (rand_xoshiro's), and from 0 the published first outputs. The seed streams,
+    /// and so every committed result, rest on it.
+    #[test]
+    fn mix64_is_splitmix64() {
+        for s in [0, 1, 7, 0x9E37_79B9_7F4A_7C15, u64::MAX, 1 << 63] {
+            assert_eq!(mix64(s), rand_xoshiro::SplitMix64::seed_from_u64(s).next_u64(), "{s}");
+        }
+        let mut state = 0u64;
+        let mut outputs = [0; 4];
+        for out in &mut outputs {
+            *out = mix64(state);
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        }
+        assert_eq!(
+            outputs,
+            [0xE220_A839_7B1D_CDAF, 0x6E78_9E6A_A1B9_65F4, 0x06C4_5D18_8009_454F, 0xF88B_B8A8_724C_81EC]
+        );
+    }
+
     #[test]
     fn stream_state_is_the_generators_state() {
         for (seed, stream, index) in

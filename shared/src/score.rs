@@ -140,3 +140,122 @@ impl ScoreCase {
         Ok(ValidCase { poi_x, poi_y, poi_value, states, rover_types, params })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two POIs, two states of two rovers, coupling 2: valid.
+    fn case() -> ScoreCase {
+        ScoreCase {
+            pois: vec![vec![1.0, 2.0, 3.0], vec![-4.0, 0.5, 0.0]],
+            trajectory: vec![vec![vec![0.0, 0.0], vec![1.5, -2.0]], vec![vec![0.25, 1.0], vec![3.0, 4.0]]],
+            coupling: Some(2),
+            requirements: None,
+            rover_types: None,
+            observation_radius: None,
+            min_distance: None,
+            include_initial: None,
+            time_aggregation: None,
+            distance_aggregation: None,
+        }
+    }
+
+    /// The error of `change` applied to the valid case: its field, and that its message
+    /// has `words`.
+    fn error_of(change: impl FnOnce(&mut ScoreCase), words: &str) -> String {
+        let mut c = case();
+        change(&mut c);
+        let e = c.validate().expect_err("the changed case is invalid");
+        assert!(e.message.contains(words), "{}: `{}` does not say `{words}`", e.field, e.message);
+        e.field
+    }
+
+    #[test]
+    fn a_valid_case_in_f32_with_the_defaults() {
+        let v = case().validate().expect("valid");
+        assert_eq!((v.poi_x, v.poi_y, v.poi_value), (vec![1.0, -4.0], vec![2.0, 0.5], vec![3.0, 0.0]));
+        assert_eq!(v.states, vec![vec![[0.0, 0.0], [1.5, -2.0]], vec![[0.25, 1.0], [3.0, 4.0]]]);
+        assert_eq!(v.rover_types, vec![0, 0]);
+        let p = &v.params;
+        assert_eq!(p.requirements, vec![2]);
+        assert_eq!((p.observation_radius, p.min_distance, p.include_initial), (4.0, 1.0, true));
+        assert_eq!((p.time_aggregation, p.distance_aggregation), (TimeAggregation::default(), Default::default()));
+
+        let mut c = case();
+        (c.coupling, c.requirements, c.rover_types) = (None, Some(vec![1, 2]), Some(vec![1, 0]));
+        (c.observation_radius, c.min_distance, c.include_initial) = (Some(2.5), Some(0.5), Some(false));
+        let v = c.validate().expect("valid");
+        assert_eq!((v.rover_types, v.params.requirements), (vec![1, 0], vec![1, 2]));
+        assert_eq!((v.params.observation_radius, v.params.min_distance, v.params.include_initial), (2.5, 0.5, false));
+    }
+
+    #[test]
+    fn pois_errors_name_the_poi() {
+        assert_eq!(error_of(|c| c.pois.clear(), "at least one POI"), "pois");
+        assert_eq!(error_of(|c| c.pois[1] = vec![1.0, 2.0], "got 2 numbers"), "pois[1]");
+        assert_eq!(error_of(|c| c.pois[1].push(1.0), "got 4 numbers"), "pois[1]");
+        assert_eq!(error_of(|c| c.pois[1][0] = f64::NAN, "not a finite number"), "pois[1]");
+        assert_eq!(error_of(|c| c.pois[0][1] = f64::INFINITY, "not a finite number"), "pois[0]");
+        // Finite as `f64`, not as `f32`.
+        assert_eq!(error_of(|c| c.pois[1][2] = 1e300, "not a finite number"), "pois[1]");
+        assert_eq!(error_of(|c| c.pois[1][2] = -0.5, "must be >= 0"), "pois[1]");
+        // A value of zero is a POI worth nothing, not an error (the valid case has one), and so
+        // is a negative zero.
+        let mut c = case();
+        c.pois[0][2] = -0.0;
+        assert!(c.validate().is_ok());
+    }
+
+    #[test]
+    fn trajectory_errors_name_the_state_and_rover() {
+        assert_eq!(error_of(|c| c.trajectory.clear(), "at least one state"), "trajectory");
+        assert_eq!(error_of(|c| c.trajectory[0].clear(), "at least one rover"), "trajectory[0]");
+        assert_eq!(error_of(|c| drop(c.trajectory[1].pop()), "ragged"), "trajectory[1]");
+        assert_eq!(error_of(|c| c.trajectory[1].push(vec![0.0, 0.0]), "ragged"), "trajectory[1]");
+        assert_eq!(error_of(|c| c.trajectory[1][1] = vec![1.0], "got 1 numbers"), "trajectory[1][1]");
+        assert_eq!(error_of(|c| c.trajectory[0][1].push(2.0), "got 3 numbers"), "trajectory[0][1]");
+        assert_eq!(error_of(|c| c.trajectory[1][0][1] = f64::NEG_INFINITY, "finite"), "trajectory[1][0]");
+        assert_eq!(error_of(|c| c.trajectory[0][1][0] = -1e40, "finite"), "trajectory[0][1]");
+    }
+
+    #[test]
+    fn coupling_and_types_errors_name_the_field() {
+        assert_eq!(error_of(|c| c.requirements = Some(vec![2]), "not both"), "coupling");
+        assert_eq!(error_of(|c| c.coupling = None, "missing"), "coupling");
+        assert_eq!(error_of(|c| c.coupling = Some(0), "at least 1"), "coupling");
+        assert_eq!(error_of(|c| c.rover_types = Some(vec![0, 0]), "only goes with `requirements`"), "rover_types");
+        let typed = |c: &mut ScoreCase| (c.coupling, c.requirements) = (None, Some(vec![1, 1]));
+        assert_eq!(error_of(typed, "needs `rover_types`"), "rover_types");
+        let short = |c: &mut ScoreCase| {
+            typed(c);
+            c.rover_types = Some(vec![0]);
+        };
+        assert_eq!(error_of(short, "has 1 entries but the trajectory has 2 rovers"), "rover_types");
+        let long = |c: &mut ScoreCase| {
+            typed(c);
+            c.rover_types = Some(vec![0, 1, 1]);
+        };
+        assert_eq!(error_of(long, "has 3 entries"), "rover_types");
+        let none = |c: &mut ScoreCase| {
+            typed(c);
+            (c.requirements, c.rover_types) = (Some(vec![]), Some(vec![0, 0]));
+        };
+        assert_eq!(error_of(none, "at least one type"), "requirements");
+        for (types, bad) in [([0, 2], 1), ([-1, 0], 0), ([1, i64::MAX], 1)] {
+            let outside = |c: &mut ScoreCase| {
+                typed(c);
+                c.rover_types = Some(types.to_vec());
+            };
+            assert_eq!(error_of(outside, "outside the requirements (types 0..2)"), format!("rover_types[{bad}]"));
+        }
+    }
+
+    #[test]
+    fn reward_parameters_are_checked() {
+        assert_eq!(error_of(|c| c.observation_radius = Some(f64::NAN), "finite"), "observation_radius");
+        assert_eq!(error_of(|c| c.min_distance = Some(1e39), "finite"), "min_distance");
+        // The rest is `RewardParams::validate`'s: its errors come through.
+        assert!(error_of(|c| c.observation_radius = Some(-1.0), "").contains("observation_radius"));
+    }
+}
