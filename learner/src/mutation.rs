@@ -295,6 +295,65 @@ mod ahead {
             walk_plain(m, &mut stream, &mut weights[w..]);
         }
     }
+
+    #[cfg(test)]
+    mod tests {
+        use rand::Rng;
+        use stepstone_shared::rng::stream_rng;
+
+        use super::*;
+
+        /// A lane is its child's generator: its masks are `Below`'s answers to its draws, and
+        /// every kind of draw (`u64`, `u32`, bytes of every length), on both sides of the end of
+        /// the draws generated ahead, is what the stream's own generator gives. (`mutate_all`
+        /// takes only `u64`s today; a sampler that took the others would still give the
+        /// reference's bits.)
+        #[test]
+        fn a_lane_draws_as_its_stream() {
+            if !std::arch::is_x86_feature_detected!("avx2") {
+                return;
+            }
+            let m = Mutation::new(3, 0.3, 1.0).unwrap();
+            let mut ahead = Ahead4 { draws: [[0; 4]; AHEAD], masks: [[0; 2]; 4], states: [[0; 4]; 4] };
+            let index = |lane: usize| (lane as u64 * 11) << 33 | 5;
+            for (lane, state) in ahead.states.iter_mut().enumerate() {
+                *state = stream_state(m.seed, Stream::Mutation, index(lane));
+            }
+            // SAFETY: AVX2 checked above.
+            unsafe { ahead.generate(m.rate) };
+            for lane in 0..4 {
+                let mut own = stream_rng(m.seed, Stream::Mutation, index(lane));
+                for i in 0..AHEAD {
+                    let draw = own.next_u64();
+                    assert_eq!(ahead.draws[i][lane], draw, "lane {lane}, draw {i}");
+                    assert_eq!(
+                        ahead.masks[lane][i / 64] >> (i % 64) & 1 == 1,
+                        m.rate.of(draw),
+                        "lane {lane}, draw {i}"
+                    );
+                }
+                // From draw 100 on (as after a child of 100 weights), past the 128th.
+                let mut own = stream_rng(m.seed, Stream::Mutation, index(lane));
+                let mut lane_rng = Lane { ahead: &ahead, lane, at: 100, rest: None };
+                for _ in 0..100 {
+                    own.next_u64();
+                }
+                for k in 0..120 {
+                    match k % 3 {
+                        0 => assert_eq!(lane_rng.next_u64(), own.next_u64(), "lane {lane}, {k}"),
+                        1 => assert_eq!(lane_rng.next_u32(), own.next_u32(), "lane {lane}, {k}"),
+                        _ => {
+                            let (mut a, mut b) = ([0u8; 17], [0u8; 17]);
+                            let len = k % 18;
+                            lane_rng.fill_bytes(&mut a[..len]);
+                            own.fill_bytes(&mut b[..len]);
+                            assert_eq!(a, b, "lane {lane}, {k}: {len} bytes");
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]

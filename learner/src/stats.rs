@@ -23,7 +23,7 @@ pub fn estimate(values: &[f64]) -> Estimate {
 }
 
 /// The 0.975 quantile of Student's t with `df` degrees of freedom: the standard table up to
-/// 30, then a Cornish-Fisher expansion (error under 1e-4 there).
+/// 30 (three decimals), then a Cornish-Fisher expansion (error under 2e-6 there).
 pub fn t975(df: usize) -> f64 {
     const TABLE: [f64; 30] = [
         12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
@@ -47,18 +47,39 @@ pub fn t975(df: usize) -> f64 {
 mod tests {
     use super::*;
 
+    /// The exact quantiles (SciPy's `t.ppf(0.975, df)`): the table's are rounded to three
+    /// decimals; the expansion is within 2e-6 from 31 on.
     #[test]
-    fn t_quantiles_match_tables() {
-        for (df, t) in [(3, 3.182), (5, 2.571), (10, 2.228), (29, 2.045), (49, 2.010), (1000, 1.962)] {
-            assert!((t975(df) - t).abs() < 2e-3, "df {df}: {}", t975(df));
+    fn t_quantiles_are_the_exact_ones() {
+        let exact = [
+            (1, 12.706_204_736_174_694),
+            (3, 3.182_446_305_283_708),
+            (10, 2.228_138_851_986_274),
+            (30, 2.042_272_456_301_238),
+            (31, 2.039_513_446_396_408),
+            (40, 2.021_075_390_306_273),
+            (49, 2.009_575_237_129_239_2),
+            (100, 1.983_971_518_523_551_8),
+            (1000, 1.962_339_080_826_408_3),
+            (1_000_000, 1.959_966_356_814_107),
+        ];
+        for (df, t) in exact {
+            let within = if df <= 30 { 5e-4 } else { 1e-5 };
+            assert!((t975(df) - t).abs() < within, "df {df}: {} against {t}", t975(df));
         }
+        assert!(t975(0).is_nan());
     }
 
     #[test]
     fn estimate_of_known_values() {
         let e = estimate(&[1.0, 2.0, 3.0, 4.0]);
-        assert_eq!(e.mean, 2.5);
-        assert!((e.sd - 1.290_994).abs() < 1e-6);
-        assert!((e.ci95[1] - (2.5 + 3.182 * 1.290_994 / 2.0)).abs() < 1e-2);
+        assert_eq!((e.mean, e.n), (2.5, 4));
+        // The sample standard deviation: sqrt(5 / 3).
+        assert!((e.sd - (5.0f64 / 3.0).sqrt()).abs() < 1e-15);
+        let half = 3.182 * e.sd / 2.0;
+        assert!((e.ci95[0] - (2.5 - half)).abs() < 1e-12 && (e.ci95[1] - (2.5 + half)).abs() < 1e-12, "{e:?}");
+        // Fewer than two values: no spread, a zero-width interval.
+        assert_eq!(estimate(&[7.5]), Estimate { mean: 7.5, sd: 0.0, ci95: [7.5, 7.5], n: 1 });
+        assert_eq!(estimate(&[]), Estimate { mean: 0.0, sd: 0.0, ci95: [0.0, 0.0], n: 0 });
     }
 }
