@@ -142,10 +142,11 @@ fn kept_children_are_the_drawn_ones_and_end_with_their_generation() {
         p.write_member(g, j, member, &mut w);
         bits(&w)
     };
-    // Every member, twice (drawn and kept, then copied), in an order that mixes pools.
-    for _ in 0..2 {
+    // Every member, twice (drawn and kept, then copied), in an order that mixes pools: the
+    // last pool first, then the first (a child kept under another pool's flag then shows).
+    for pools in [(0..n).rev().collect::<Vec<_>>(), (0..n).collect()] {
         for member in (0..2 * k).rev() {
-            for j in 0..n {
+            for &j in &pools {
                 let mut w = vec![f32::NAN; nw];
                 pop.write_member_kept(0, j, member, &mut w);
                 assert_eq!(bits(&w), drawn(&pure, 0, j, member), "member {member} of pool {j}");
