@@ -256,6 +256,11 @@ mod tests {
         assert_eq!(error_of(|c| c.observation_radius = Some(f64::NAN), "finite"), "observation_radius");
         assert_eq!(error_of(|c| c.min_distance = Some(1e39), "finite"), "min_distance");
         // The rest is `RewardParams::validate`'s: its errors come through.
-        assert!(error_of(|c| c.observation_radius = Some(-1.0), "").contains("observation_radius"));
+        assert_eq!(error_of(|c| c.observation_radius = Some(-1.0), "finite number > 0"), "observation_radius");
+        assert_eq!(error_of(|c| c.min_distance = Some(0.0), "finite number > 0"), "min_distance");
+        let needless = |c: &mut ScoreCase| {
+            (c.coupling, c.requirements, c.rover_types) = (None, Some(vec![0, 0]), Some(vec![0, 1]));
+        };
+        assert_eq!(error_of(needless, "at least one observer"), "requirements");
     }
 }
