@@ -76,12 +76,14 @@ mod tests {
         assert_eq!((e.mean, e.n), (2.5, 4));
         // The sample standard deviation: sqrt(5 / 3).
         assert!((e.sd - (5.0f64 / 3.0).sqrt()).abs() < 1e-15);
-        let half = 3.182 * e.sd / 2.0;
+        // `t975`'s own values, which the test above checks.
+        let half = t975(3) * e.sd / 2.0;
         assert!((e.ci95[0] - (2.5 - half)).abs() < 1e-12 && (e.ci95[1] - (2.5 + half)).abs() < 1e-12, "{e:?}");
         // Two values: one degree of freedom.
         let e = estimate(&[1.0, 3.0]);
         assert_eq!((e.mean, e.sd), (2.0, 2.0f64.sqrt()));
-        assert!((e.ci95[0] - (2.0 - 12.706)).abs() < 1e-12 && (e.ci95[1] - (2.0 + 12.706)).abs() < 1e-12, "{e:?}");
+        let half = t975(1) * e.sd / 2.0f64.sqrt();
+        assert!((e.ci95[0] - (2.0 - half)).abs() < 1e-12 && (e.ci95[1] - (2.0 + half)).abs() < 1e-12, "{e:?}");
         // Fewer than two values: no spread, a zero-width interval.
         assert_eq!(estimate(&[7.5]), Estimate { mean: 7.5, sd: 0.0, ci95: [7.5, 7.5], n: 1 });
         assert_eq!(estimate(&[]), Estimate { mean: 0.0, sd: 0.0, ci95: [0.0, 0.0], n: 0 });

@@ -394,8 +394,8 @@ fn golden_rover_runs_are_reproduced_bit_for_bit() {
     ] {
         let dir = temp(name);
         let experiment = golden.join(format!("{name}.toml"));
-        let args = ["run", experiment.to_str().unwrap(), "--kernel", "portable", "--in-process", "--no-plots", "--out"];
-        let out = stepstone(&[&args[..], &[dir.to_str().unwrap()]].concat());
+        let (experiment, to) = (experiment.to_str().unwrap(), dir.to_str().unwrap());
+        let out = stepstone(&["run", experiment, "--kernel", "portable", "--in-process", "--no-plots", "--out", to]);
         assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
         let again = format!("regenerate tests/golden/{name}/ as tests/golden/README.md says");
         assert_same_files(&dir, &golden.join(name), files, &again);
