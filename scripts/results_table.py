@@ -44,10 +44,60 @@ WORDS = {
     "fig5.7": "Agrees: D++ ends about 1.7x above G and D (the thesis: about 1.5x), which never reach 90% of its "
     "final mean.",
     "fig5.8": "Agrees: rovers of the three types travel together in mixed groups.",
-    "fig5.9": "Partly: D++ is well ahead, but G and D do not fall to zero; not analysed yet (POIs reachable from "
-    "the start box, with t = 0 counted by default, are one explanation to check).",
+    "fig5.9": "Partly: D++ ends about 1.5x above G and D, but they do not fail: they rise from about 3.9 at "
+    "generation 0 to about 14 (the variants below). Not because t = 0 is counted: without it the rewards start at "
+    "3.5-3.9 as before and end within 10%. Teams of random policies already meet the requirement: 58% of them score "
+    "G > 0 in these worlds (`cargo run --release -p stepstone-evaluator --example random_teams`; for the other "
+    "settings, give it their domain table), as a random rover "
+    "turns a median 85 degrees a step and so ends a median 2.4 from its start after a path of 18, and all nine "
+    "start in one 3 x 3 box. So G and D have a signal from the first generation. From a 10 x 10 box 16% of random "
+    "teams score, the start is lower (2.0) and D++'s lead smaller (18.0 against 12.8 and 13.6). In fig5.5 (51% "
+    "of random teams score) D++ ends 2.4x above G and D.",
     "fig5.10": "Agrees: after 25% of the rovers fail D++ drops more than G and D (below) and stays ahead of both.",
 }
+
+
+# Variants of a figure's experiment (scripts/ablations/, run by scripts/reproduce.sh into
+# results/<name>/), each with the one thing it changes.
+ABLATIONS = {
+    "fig5.9": [
+        ("fig5.9-no-initial", "states t = 1..=T only (`include_initial = false`)"),
+        ("fig5.9-box10", "rovers start in a 10 x 10 box (`start_box = 10`)"),
+    ],
+}
+
+
+def first_and_final(folder):
+    """Each reward's mean performance at the first recorded generation and its final mean."""
+    rows = [line.split(",") for line in (folder / "mean_curves.csv").read_text().splitlines()[1:]]
+    first = {}
+    for r in rows:
+        first.setdefault(r[0], float(r[3]))
+    data = json.loads((folder / "summary.json").read_text())
+    return first, {r["reward"]: r["final_performance"]["mean"] for r in data["results"]}
+
+
+def ablation_table(fig):
+    """The figure's own experiment and its variants side by side (empty if it has none)."""
+    variants = [(fig, "none (the preset)")] + ABLATIONS.get(fig, [])
+    if len(variants) == 1:
+        return []
+    out = [
+        "Variants (`scripts/ablations/`), mean performance at generation 0 and at the end:",
+        "",
+        "| experiment | change | G | D | Dpp |",
+        "|---|---|---|---|---|",
+    ]
+    for name, change in variants:
+        folder = RESULTS / name
+        if not (folder / "summary.json").exists():
+            out.append(f"| {name} | {change} | not run yet (`scripts/reproduce.sh {name}`) | | |")
+            continue
+        first, final = first_and_final(folder)
+        cells = " | ".join(f"{first[r]:.2f} -> {final[r]:.2f}" for r in ("G", "D", "Dpp"))
+        out.append(f"| [{name}]({name}/README.md) | {change} | {cells} |")
+    out.append("")
+    return out
 
 
 def drop_at_failures(folder, generation=2000):
@@ -118,6 +168,7 @@ def main() -> None:
             out.append("")
         out.append("Plots: " + ", ".join(f"[{p}]({fig}/{p})" for p in plots) + (f"; wall time {wall.group(1)} s." if wall else "."))
         out.append("")
+        out.extend(ablation_table(fig))
     out.append(f"Wall time of the figures, summed from their READMEs (2-core machine, with other work running")
     out.append(f"beside the reproduction at higher priority, so an upper bound): {total_wall:.0f} s.")
     out.append("")
