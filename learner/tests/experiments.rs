@@ -207,6 +207,44 @@ fn results_folder_is_self_describing() {
 }
 
 #[test]
+fn a_run_into_an_earlier_runs_folder_leaves_none_of_its_plots() {
+    let dir = temp("rerun");
+    let path = dir.to_str().unwrap();
+    let files = |ext: &str| -> Vec<String> {
+        let mut names: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .filter(|n| n.ends_with(ext))
+            .collect();
+        names.sort();
+        names
+    };
+    // A sweep's plots (per coupling, and the finals), then a rover run's (paths too).
+    let out = stepstone(&["run", "fig4.4", "--trials", "1", "--generations", "20", "--out", path]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(files(".png").contains(&"learning_curves_coupling_10.png".to_string()), "{:?}", files(".png"));
+    std::fs::write(dir.join("notes.txt"), "mine").unwrap();
+    std::fs::write(dir.join("my_plot.png"), "mine").unwrap();
+    let out = stepstone(&["run", "fig5.4", "--trials", "1", "--generations", "3", "--out", path]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    assert!(log.contains("removed final_vs_coupling.png: an earlier run's"), "{log}");
+    let plots = ["calls_per_evaluation", "learning_curves", "my_plot", "paths"];
+    assert_eq!(files(".png"), plots.map(|p| format!("{p}.png")));
+    assert_eq!(files(".svg"), ["calls_per_evaluation.svg", "learning_curves.svg", "paths.svg"]);
+    // Without plots and without paths: none of the earlier run's is left, and the files
+    // of other names stay.
+    let out = stepstone(&["run", "fig4.2", "--trials", "1", "--generations", "20", "--no-plots", "--out", path]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(files(".png"), ["my_plot.png"]);
+    assert!(files(".svg").is_empty(), "{:?}", files(".svg"));
+    assert!(!dir.join("paths.json").exists());
+    assert_eq!(read(&dir, "notes.txt"), "mine");
+    assert!(read(&dir, "README.md").starts_with("# fig4.2"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn sweep_adds_its_column_and_the_final_plot() {
     let dir = temp("sweep");
     let out = stepstone(&["run", "fig4.4", "--trials", "2", "--generations", "30", "--out", dir.to_str().unwrap()]);

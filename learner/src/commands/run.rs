@@ -165,7 +165,44 @@ pub fn write_results(
         }
     }
     write("README.md", &results::readme(experiment, outcome, provenance, &summary, &files))?;
+    let mut written = files;
+    if best_path.is_some() {
+        written.push("paths.json".into());
+    }
+    remove_stale_outputs(dir, &written, log);
     Ok(())
+}
+
+/// Whether `name` is one of the files a run writes only sometimes: `paths.json` and the
+/// plots ([`draw_plots`]'s names). The others (`curves.csv`, `mean_curves.csv`,
+/// `summary.json`, `README.md`, `config.toml`) every run writes.
+fn is_optional_output(name: &str) -> bool {
+    let Some(stem) = name.strip_suffix(".png").or_else(|| name.strip_suffix(".svg")) else {
+        return name == "paths.json";
+    };
+    matches!(stem, "learning_curves" | "final_vs_coupling" | "calls_per_evaluation" | "paths")
+        || stem.strip_prefix("learning_curves_coupling_").is_some_and(|c| c.parse::<u64>().is_ok())
+}
+
+/// Removes from `dir` the optional outputs ([`is_optional_output`]) this run did not write
+/// (`written`): an earlier run's in the same folder, whose data files this run has just
+/// replaced, so they no longer describe what the folder holds. Files of other names stay. A
+/// file that cannot be removed is a warning: the run's own files are written.
+fn remove_stale_outputs(dir: &Path, written: &[String], log: &dyn Fn(&str)) {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) => return log(&format!("warning: {}: {e}; an earlier run's plots may be left", dir.display())),
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if is_optional_output(name) && !written.iter().any(|w| w == name) {
+            match std::fs::remove_file(entry.path()) {
+                Ok(()) => log(&format!("removed {name}: an earlier run's, which this run does not write")),
+                Err(e) => log(&format!("warning: {}: {e} (an earlier run's)", entry.path().display())),
+            }
+        }
+    }
 }
 
 fn draw_plots(
