@@ -48,7 +48,7 @@ WORDS = {
     "generation 0 to about 14 (the variants below). Not because t = 0 is counted: without it the rewards start at "
     "3.5-3.9 as before and end within 10%. Teams of random policies already meet the requirement: 58% of them score "
     "G > 0 in these worlds (`cargo run --release -p stepstone-evaluator --example random_teams`; for the other "
-    "settings, give it their domain table), as a random rover "
+    "settings, give it their `config.toml`), as a random rover "
     "turns a median 85 degrees a step and so ends a median 2.4 from its start after a path of 18, and all nine "
     "start in one 3 x 3 box. So G and D have a signal from the first generation. From a 10 x 10 box 16% of random "
     "teams score, the start is lower (2.0) and D++'s lead smaller (18.0 against 12.8 and 13.6). In fig5.5 (51% "
