@@ -92,7 +92,7 @@ impl Measures {
         let centre =
             [ends.iter().map(|p| p[0]).sum::<f64>() / n as f64, ends.iter().map(|p| p[1]).sum::<f64>() / n as f64];
         self.spread.push(ends.iter().map(|p| (p[0] - centre[0]).hypot(p[1] - centre[1])).sum::<f64>() / n as f64);
-        for j in 0..n {
+        for (j, end) in ends.iter().enumerate() {
             let start = at(0, j);
             let (mut path, mut farthest) = (0.0f64, 0.0f64);
             let mut previous: Option<[f64; 2]> = None;
@@ -108,7 +108,7 @@ impl Measures {
                 previous = Some(step);
             }
             self.path.push(path);
-            self.end.push((ends[j][0] - start[0]).hypot(ends[j][1] - start[1]));
+            self.end.push((end[0] - start[0]).hypot(end[1] - start[1]));
             self.farthest.push(farthest);
         }
     }
