@@ -35,8 +35,11 @@ WORDS = {
     "fig4.4": "Partly: D and D++ are optimal at every C (D++ equals D here, c_i = 0), but G is lower only for "
     "C <= 5; for larger C nearly any assignment is optimal under the linear objective, G included.",
     "fig4.5": "Agrees: D and D++ stay at 0.97-1.00 and G is lower than under the linear objective at every C.",
-    "fig5.3": "Agrees in kind, not in size: D++ ends about 44% above D (the thesis: up to 100%), and G and D never "
-    "reach 90% of D++'s final mean, so 'about 4x faster' is if anything an understatement.",
+    "fig5.3": "Agrees in kind, not in size: D++ ends about 44% above D (the thesis: up to 100%; at no recorded "
+    "generation is it more than 55% above), and G and D never reach 90% of D++'s final mean, so 'about 4x faster' "
+    "is if anything an understatement. As in fig5.9, teams of random policies often meet the coupling here (71% "
+    "score G > 0, `random_teams` with this folder's `config.toml`), so D has a signal from the first generation; "
+    "that may be why its gap to D++ is smaller than the thesis', which this reproduction has not tested.",
     "fig5.4": "Agrees: the champion team moves in small groups that observe POIs together.",
     "fig5.5": "Agrees: G and D stay low while D++ learns, ending about 2.4x higher.",
     "fig5.6": "Agrees: the average calls to G per agent evaluation fall fastest in the first 500 generations, "

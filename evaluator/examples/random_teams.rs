@@ -1,5 +1,5 @@
-//! What teams of random policies do in a setting: the policies of generation 0, every weight
-//! drawn `N(0, 1)` (SPEC section 5), in the worlds of an experiment's trials. It prints how
+//! What teams of random policies do in a setting: policies drawn as generation 0's are, every
+//! weight `N(0, 1)` (SPEC section 5), in the worlds of an experiment's trials. It prints how
 //! often such a team scores G > 0 and how its rovers move: path length, how far each gets from
 //! its start, how much it turns per step, how far the team spreads. A rover whose outputs
 //! change little turns by about the same angle every step (its heading follows its step, and
@@ -73,10 +73,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 /// What the teams seen so far scored and how their rovers moved.
 #[derive(Default)]
 struct Measures {
-    /// Per team: its G, and the mean distance of its rovers from their centre at the end.
+    /// Per team: its G.
     g: Vec<f64>,
+    /// Per team: the mean distance of its rovers from their centre at the end.
     spread: Vec<f64>,
-    /// Per rover.
+    /// Per rover: its path's length, its distance from its start at the end and the farthest.
     path: Vec<f64>,
     end: Vec<f64>,
     farthest: Vec<f64>,
