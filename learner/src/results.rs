@@ -36,16 +36,7 @@ impl OutputDir {
 pub fn prepare_dir(out: Option<&Path>, experiment: &Experiment) -> Result<OutputDir, String> {
     let dir = match out {
         Some(dir) => dir.to_path_buf(),
-        None => {
-            let base = format!("results/{}-{}", utc_date(), experiment.name);
-            let mut dir = PathBuf::from(&base);
-            let mut k = 2;
-            while dir.exists() {
-                dir = PathBuf::from(format!("{base}-{k}"));
-                k += 1;
-            }
-            dir
-        }
+        None => first_free(&format!("results/{}-{}", utc_date(), experiment.name)),
     };
     let created: Vec<PathBuf> =
         dir.ancestors().take_while(|d| !d.as_os_str().is_empty() && !d.exists()).map(Path::to_path_buf).collect();
@@ -60,10 +51,30 @@ pub fn prepare_dir(out: Option<&Path>, experiment: &Experiment) -> Result<Output
     Ok(made)
 }
 
+/// `base`, or the first of `base-2`, `base-3`, ... that does not exist.
+fn first_free(base: &str) -> PathBuf {
+    let mut dir = PathBuf::from(base);
+    let mut k = 2;
+    while dir.exists() {
+        dir = PathBuf::from(format!("{base}-{k}"));
+        k += 1;
+    }
+    dir
+}
+
 /// Today's date, UTC, `YYYY-MM-DD`.
 pub fn utc_date() -> String {
-    let days =
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs() / 86_400) as i64;
+    utc_date_at(std::time::SystemTime::now())
+}
+
+/// The UTC date of `time`, `YYYY-MM-DD` (1970-01-01 for a time before it).
+fn utc_date_at(time: std::time::SystemTime) -> String {
+    let days = time.duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs() / 86_400) as i64;
+    civil_date(days)
+}
+
+/// The date `days` days after 1970-01-01, `YYYY-MM-DD` (proleptic Gregorian).
+fn civil_date(days: i64) -> String {
     // Civil from days (Howard Hinnant's algorithm).
     let z = days + 719_468;
     let era = z.div_euclid(146_097);
@@ -409,4 +420,69 @@ pub fn mean_curves_csv(experiment: &Experiment, curves: &[MeanCurve]) -> String 
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every day from 1600 to 2400 (the Gregorian rules for 1700, 1800, 1900, 2000 and 2100
+    /// among them), against a calendar that counts days one at a time from the epoch.
+    #[test]
+    fn civil_dates_follow_the_calendar_day_by_day() {
+        let leap = |y: i64| y % 4 == 0 && (y % 100 != 0 || y % 400 == 0);
+        let days_in = |y: i64, m: i64| match m {
+            2 if leap(y) => 29,
+            2 => 28,
+            4 | 6 | 9 | 11 => 30,
+            _ => 31,
+        };
+        let text = |(y, m, d): (i64, i64, i64)| format!("{y:04}-{m:02}-{d:02}");
+        let (mut date, mut day) = ((1970, 1, 1), 0);
+        while date.0 < 2400 {
+            assert_eq!(civil_date(day), text(date), "day {day}");
+            let (y, m, d) = date;
+            date = if d < days_in(y, m) {
+                (y, m, d + 1)
+            } else if m < 12 {
+                (y, m + 1, 1)
+            } else {
+                (y + 1, 1, 1)
+            };
+            day += 1;
+        }
+        let (mut date, mut day) = ((1970, 1, 1), 0);
+        while date.0 >= 1600 {
+            assert_eq!(civil_date(day), text(date), "day {day}");
+            let (y, m, d) = date;
+            date = if d > 1 {
+                (y, m, d - 1)
+            } else if m > 1 {
+                (y, m - 1, days_in(y, m - 1))
+            } else {
+                (y - 1, 12, 31)
+            };
+            day -= 1;
+        }
+        // A day is 86,400 s of the clock.
+        let at = |secs: u64| utc_date_at(std::time::UNIX_EPOCH + std::time::Duration::from_secs(secs));
+        assert_eq!((at(86_399), at(86_400)), ("1970-01-01".to_string(), "1970-01-02".to_string()));
+        assert_eq!(at(20_809 * 86_400 + 43_200), civil_date(20_809));
+        assert_eq!(utc_date().len(), 10);
+    }
+
+    #[test]
+    fn a_taken_folder_name_gets_the_next_free_number() {
+        let root = std::env::temp_dir().join(format!("stepstone-free-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let base = root.join("2026-12-22-fig5.3");
+        let base = base.to_str().unwrap();
+        assert_eq!(first_free(base), PathBuf::from(base));
+        std::fs::create_dir_all(base).unwrap();
+        assert_eq!(first_free(base), PathBuf::from(format!("{base}-2")));
+        std::fs::create_dir_all(format!("{base}-2")).unwrap();
+        std::fs::create_dir_all(format!("{base}-4")).unwrap();
+        assert_eq!(first_free(base), PathBuf::from(format!("{base}-3")));
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }
