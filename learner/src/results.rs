@@ -312,8 +312,10 @@ pub fn cpu_model() -> String {
         .unwrap_or_else(|| std::env::consts::ARCH.to_string())
 }
 
+/// `arg` as a POSIX shell reads it back: as it is when it has only safe characters, else in
+/// single quotes (an empty one too).
 fn shell_quote(arg: &str) -> String {
-    if arg.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,".contains(c)) {
+    if !arg.is_empty() && arg.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,".contains(c)) {
         arg.to_string()
     } else {
         format!("'{}'", arg.replace('\'', "'\\''"))
@@ -469,6 +471,17 @@ mod tests {
         assert_eq!((at(86_399), at(86_400)), ("1970-01-01".to_string(), "1970-01-02".to_string()));
         assert_eq!(at(20_809 * 86_400 + 43_200), civil_date(20_809));
         assert_eq!(utc_date().len(), 10);
+    }
+
+    #[test]
+    fn command_lines_are_quoted_as_a_shell_reads_them() {
+        for plain in ["fig5.3", "--out", "results/a-b_c.d=e:f,g"] {
+            assert_eq!(shell_quote(plain), plain);
+        }
+        assert_eq!(shell_quote("my run.toml"), "'my run.toml'");
+        assert_eq!(shell_quote("it's"), r"'it'\''s'");
+        assert_eq!(shell_quote("$HOME"), "'$HOME'");
+        assert_eq!(shell_quote(""), "''");
     }
 
     #[test]
