@@ -70,9 +70,15 @@ ABLATIONS = {
 }
 
 
+def mean_rows(folder):
+    """The rows of a folder's mean_curves.csv, split into fields (reward, generation, calls to
+    G, mean performance, ...)."""
+    return [line.split(",") for line in (folder / "mean_curves.csv").read_text().splitlines()[1:]]
+
+
 def first_and_final(folder):
     """Each reward's mean performance at the first recorded generation and its final mean."""
-    rows = [line.split(",") for line in (folder / "mean_curves.csv").read_text().splitlines()[1:]]
+    rows = mean_rows(folder)
     first = {}
     for r in rows:
         first.setdefault(r[0], float(r[3]))
@@ -105,7 +111,7 @@ def ablation_table(fig):
 
 def drop_at_failures(folder, generation=2000):
     """Each reward's mean performance just before `generation` and at the end."""
-    rows = [line.split(",") for line in (folder / "mean_curves.csv").read_text().splitlines()[1:]]
+    rows = mean_rows(folder)
     out = {}
     for reward in sorted({r[0] for r in rows}):
         mine = [(int(r[1]), float(r[3])) for r in rows if r[0] == reward]

@@ -10,9 +10,10 @@
 //! cargo run --release -p stepstone-evaluator --example random_teams -- 50 30 results/fig5.5/config.toml
 //! ```
 //! Arguments: the number of worlds (the worlds of trials `0..`, seeded as `stepstone run`
-//! seeds them from the experiment seed 1; default 50), of teams per world (default 30, a
-//! generation's batch) and an experiment file (its `[rover.domain]`; a swept parameter keeps
-//! the file's own value) or a domain TOML file; by default the fig5.9 setting.
+//! seeds them from the experiment's seed: an experiment file's `seed`, else 1; default 50), of
+//! teams per world (default 30, a generation's batch) and an experiment file (its
+//! `[rover.domain]`; a swept parameter keeps the file's own value) or a domain TOML file; by
+//! default the fig5.9 setting.
 
 use std::io::Write;
 
@@ -28,11 +29,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         args.get(at).map_or(Ok(default), |s| s.parse().map_err(|e| format!("argument {}: {s:?}: {e}", at + 1)))
     };
     let (worlds, teams) = (count(0, 50)?, count(1, 30)?);
+    let mut seed = 1;
     let domain = match args.get(2) {
         Some(path) => {
             let text = std::fs::read_to_string(path).map_err(|e| format!("{path}: {e}"))?;
             // An experiment file's domain is its `[rover.domain]` table.
             let table: toml::Table = text.parse().map_err(|e| format!("{path}: {e}"))?;
+            if let Some(value) = table.get("seed") {
+                seed =
+                    value.as_integer().and_then(|s| u64::try_from(s).ok()).ok_or(format!("{path}: seed: {value}"))?;
+            }
             let text = match table.get("rover").and_then(|r| r.get("domain")) {
                 Some(domain) => toml::to_string(domain).map_err(|e| format!("{path}: [rover.domain]: {e}"))?,
                 None if table.contains_key("name") => {
@@ -52,7 +58,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let failed = vec![false; n];
     let mut measures = Measures::default();
     for world in 0..worlds {
-        let mut evaluator = Evaluator::for_seed(&domain, trial_seed(1, world as u64));
+        let mut evaluator = Evaluator::for_seed(&domain, trial_seed(seed, world as u64));
         let mut rng = stream_rng(world as u64, Stream::Init, 0);
         let weights: Vec<f32> = (0..teams * evaluator.team_len()).map(|_| rng.sample(StandardNormal)).collect();
         let batch = Batch { weights: &weights, failed: &failed, kind: RewardKind::G };

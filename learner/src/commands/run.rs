@@ -173,15 +173,24 @@ pub fn write_results(
     Ok(())
 }
 
+/// The names of [`draw_plots`]' plots (each a `.png` and an `.svg`): the learning curves of an
+/// experiment, or of each coupling of a sweep (the prefix and the value), the final performance
+/// over the couplings, D++'s calls to G, the champion's paths.
+const LEARNING_CURVES: &str = "learning_curves";
+const LEARNING_CURVES_AT_COUPLING: &str = "learning_curves_coupling_";
+const FINAL_VS_COUPLING: &str = "final_vs_coupling";
+const CALLS_PER_EVALUATION: &str = "calls_per_evaluation";
+const PATHS: &str = "paths";
+
 /// Whether `name` is one of the files a run writes only sometimes: `paths.json` and the
-/// plots ([`draw_plots`]'s names). The others (`curves.csv`, `mean_curves.csv`,
-/// `summary.json`, `README.md`, `config.toml`) every run writes.
+/// plots. The others (`curves.csv`, `mean_curves.csv`, `summary.json`, `README.md`,
+/// `config.toml`) every run writes.
 fn is_optional_output(name: &str) -> bool {
     let Some(stem) = name.strip_suffix(".png").or_else(|| name.strip_suffix(".svg")) else {
         return name == "paths.json";
     };
-    matches!(stem, "learning_curves" | "final_vs_coupling" | "calls_per_evaluation" | "paths")
-        || stem.strip_prefix("learning_curves_coupling_").is_some_and(|c| c.parse::<u64>().is_ok())
+    [LEARNING_CURVES, FINAL_VS_COUPLING, CALLS_PER_EVALUATION, PATHS].contains(&stem)
+        || stem.strip_prefix(LEARNING_CURVES_AT_COUPLING).is_some_and(|c| c.parse::<u64>().is_ok())
 }
 
 /// Removes from `dir` the optional outputs ([`is_optional_output`]) this run did not write
@@ -231,8 +240,8 @@ fn draw_plots(
             })
             .collect();
         let (stem, title) = match variant.value {
-            Some(c) => (format!("learning_curves_coupling_{c}"), format!("{}: coupling {c}", experiment.name)),
-            None => ("learning_curves".to_string(), experiment.name.clone()),
+            Some(c) => (format!("{LEARNING_CURVES_AT_COUPLING}{c}"), format!("{}: coupling {c}", experiment.name)),
+            None => (LEARNING_CURVES.to_string(), experiment.name.clone()),
         };
         files.extend(plots::line_chart(dir, &stem, &title, "calls to G", y_label, &lines, false)?);
     }
@@ -257,7 +266,7 @@ fn draw_plots(
             })
             .collect();
         let title = format!("{}: final performance", experiment.name);
-        files.extend(plots::line_chart(dir, "final_vs_coupling", &title, "coupling C", y_label, &lines, true)?);
+        files.extend(plots::line_chart(dir, FINAL_VS_COUPLING, &title, "coupling C", y_label, &lines, true)?);
     }
     let dpp: Vec<&MeanCurve> = curves.iter().filter(|c| c.reward == RewardKind::Dpp).collect();
     if !dpp.is_empty() {
@@ -279,7 +288,7 @@ fn draw_plots(
         let title = format!("{}: calls to G per agent evaluation (D++)", experiment.name);
         files.extend(plots::line_chart(
             dir,
-            "calls_per_evaluation",
+            CALLS_PER_EVALUATION,
             &title,
             step,
             "average calls to G (c_i + 3)",
@@ -291,7 +300,7 @@ fn draw_plots(
         let title = format!("{}: champion paths (G = {:.2})", experiment.name, path.performance);
         files.extend(plots::paths_chart(
             dir,
-            "paths",
+            PATHS,
             &title,
             path,
             domain.reward.observation_radius as f64,
