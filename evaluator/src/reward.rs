@@ -21,6 +21,13 @@
 //!   (`RewardEngine::observation_full`).
 //! - Removing rover `i` (D) leaves a block's value alone where every requirement still holds
 //!   and `i` is not among its type's `req` nearest: the real value is kept, no sums.
+//! - With `Max`, a changed block whose value cannot exceed its POI's maximum so far is not
+//!   computed. Removing a rover raises no block's value, so D passes over blocks whose real
+//!   value is at most that maximum (and whole POIs whose best state rover `i` does not
+//!   observe). Fewer copies raise no block above more copies, so the D++ sweep passes over
+//!   blocks whose full-team value (kept from Algorithm 4's first counterfactual) is at most it.
+//!   Both hold bit for bit: each type's nearest distances only grow, and rounded sums and the
+//!   division are monotone.
 //!
 //! One rover type (the homogeneous domain) takes its own path, `one_type`: the same values
 //! from less bookkeeping (see there). Tests compare the two paths bit for bit.
@@ -157,6 +164,12 @@ pub struct RewardEngine {
     capped: Vec<u32>,
     cache_keys: Vec<u32>,
     cache_values: Vec<f32>,
+    /// The current rover's full-team counterfactual (its first D++ one), capped, and its
+    /// value at each of the rover's sightings and its maximum over each run (with `Max`):
+    /// bounds for the sweep's counterfactuals ([`RECORDED`]).
+    full_capped: Vec<u32>,
+    full_values: Vec<f32>,
+    full_run_max: Vec<f32>,
     observed: Vec<Observed>,
     /// `sum(req)`, the divisor of the mean distance.
     total_required: f32,
@@ -257,9 +270,9 @@ impl RewardEngine {
             let ty = rover_types[i] as usize;
             self.runs_of(i, params);
             let without = if self.general_only {
-                self.counterfactual(i, pois, params, &Without::<T, false> { rover: i as u32, ty })
+                self.counterfactual::<NO_BOUND>(i, pois, params, &Without::<T, false> { rover: i as u32, ty })
             } else {
-                self.counterfactual(i, pois, params, &Without::<T, true> { rover: i as u32, ty })
+                self.counterfactual::<REAL_BOUND>(i, pois, params, &Without::<T, true> { rover: i as u32, ty })
             };
             agent.d = g - without;
             agent.g_computed = 2;
@@ -379,29 +392,71 @@ impl RewardEngine {
     }
 
     /// `G(z')` for the team changed by `change` wherever rover `i` observes (`runs` filled
-    /// for it).
-    fn counterfactual(&mut self, i: usize, pois: PoiView<'_>, params: &RewardParams, change: &impl Changed) -> f32 {
+    /// for it). With `Max`, `BOUND` says which blocks it need not compute: one whose changed
+    /// value cannot exceed the maximum found so far for its POI changes nothing ([`REAL_BOUND`],
+    /// [`RECORDED`]); with [`RECORD`] it keeps every value for later calls' bounds.
+    fn counterfactual<const BOUND: u8>(
+        &mut self,
+        i: usize,
+        pois: PoiView<'_>,
+        params: &RewardParams,
+        change: &impl Changed,
+    ) -> f32 {
         let n_states = self.n_states;
         let mut scratch = std::mem::take(&mut self.scratch_poi);
         scratch.clear();
         scratch.extend_from_slice(&self.base_poi);
+        let mut recorded = std::mem::take(&mut self.full_values);
+        let mut run_max = std::mem::take(&mut self.full_run_max);
+        if BOUND == RECORD {
+            recorded.clear();
+            recorded.resize(self.sightings[i].len(), f32::INFINITY);
+            run_max.clear();
+        }
         let sightings = &self.sightings[i];
-        for &(start, end, untouched) in &self.runs {
-            let run = &sightings[start as usize..end as usize];
+        for (r, &(start, end, untouched)) in self.runs.iter().enumerate() {
+            let (start, end) = (start as usize, end as usize);
+            let run = &sightings[start..end];
             let p = run[0].poi as usize;
             let (first, value) = (p * n_states, pois.value[p]);
             scratch[p] = match untouched {
                 // With `Max`: the replaced values folded onto the others' maximum (`max` is
                 // exact, so the order changes no bit), by comparisons (see `max_outside`).
                 Some(mut m) => {
-                    for seen in run {
-                        let v = change.value(self, first + seen.state as usize, value, seen.distance, params);
-                        if v > m {
-                            m = v;
+                    // A whole run passed over: no changed value of it can exceed `m`.
+                    let skip = match BOUND {
+                        REAL_BOUND => m >= self.base_poi[p],
+                        RECORDED => m >= run_max[r],
+                        _ => false,
+                    };
+                    if !skip {
+                        let mut top = 0.0f32;
+                        for (k, seen) in run.iter().enumerate() {
+                            let block = first + seen.state as usize;
+                            if (BOUND == REAL_BOUND && self.base_obs[block] <= m)
+                                || (BOUND == RECORDED && recorded[start + k] <= m)
+                            {
+                                continue;
+                            }
+                            let v = change.value(self, block, value, seen.distance, params);
+                            if BOUND == RECORD {
+                                recorded[start + k] = v;
+                                if v > top {
+                                    top = v;
+                                }
+                            }
+                            if v > m {
+                                m = v;
+                            }
+                        }
+                        if BOUND == RECORD {
+                            run_max.push(top);
                         }
                     }
                     m
                 }
+                // No bounds: every value counts (and `run_max`, read with `Max` only, stays
+                // empty).
                 None => aggregate_replaced(
                     params.time_aggregation,
                     &self.base_obs[first..first + n_states],
@@ -413,6 +468,8 @@ impl RewardEngine {
         }
         let total = scratch.iter().sum();
         self.scratch_poi = scratch;
+        self.full_values = recorded;
+        self.full_run_max = run_max;
         total
     }
 
@@ -574,7 +631,7 @@ impl RewardEngine {
         let mut full = std::mem::take(&mut self.full);
         full.clear();
         full.extend(self.composition.iter().enumerate().map(|(tau, &have)| have - (tau == ty) as u32));
-        let full_value = (self.with_partners::<T>(i, &full, pois, params) - g) / (n_rovers - 1) as f32;
+        let full_value = (self.with_partners::<T, true>(i, &full, pois, params) - g) / (n_rovers - 1) as f32;
         self.full = full;
         if full_value <= d {
             return (d, 0, self.cache_values.len() as u32);
@@ -587,7 +644,7 @@ impl RewardEngine {
             for tau in 0..n_types {
                 partners[tau] += 1;
                 c += 1;
-                let value = (self.with_partners::<T>(i, &partners, pois, params) - g) / c as f32;
+                let value = (self.with_partners::<T, false>(i, &partners, pois, params) - g) / c as f32;
                 if value > d {
                     break 'sweep value;
                 }
@@ -600,8 +657,12 @@ impl RewardEngine {
         (result, c, self.cache_values.len() as u32)
     }
 
-    /// `G(z_+partners,i)`, computed once per distinct saturated partner vector.
-    fn with_partners<const T: usize>(
+    /// `G(z_+partners,i)`, computed once per distinct saturated partner vector. `FULL`: the
+    /// rover's first, the full team's (Algorithm 4's first counterfactual), whose values are
+    /// kept as bounds for the sweep's: copies only add observers, so fewer copies of every type
+    /// give each block at most the value of more (each type's nearest distances, in order,
+    /// only grow, and rounded sums and the division are monotone).
+    fn with_partners<const T: usize, const FULL: bool>(
         &mut self,
         i: usize,
         partners: &[u32],
@@ -616,10 +677,21 @@ impl RewardEngine {
         let value = match hit {
             Some(k) => self.cache_values[k],
             None => {
-                let value = if capped == self.cap && !self.general_only {
-                    self.counterfactual(i, pois, params, &Full)
+                let value = if self.general_only {
+                    self.counterfactual::<NO_BOUND>(i, pois, params, &With::<T> { copies: &capped })
+                } else if FULL {
+                    self.full_capped.clone_from(&capped);
+                    if capped == self.cap {
+                        self.counterfactual::<RECORD>(i, pois, params, &Full)
+                    } else {
+                        self.counterfactual::<RECORD>(i, pois, params, &With::<T> { copies: &capped })
+                    }
+                } else if capped.iter().zip(&self.full_capped).all(|(n, full)| n <= full) {
+                    // The sweep may add more of a type than the team has (Algorithm 4 adds one
+                    // of every type in turn): then the full team's values bound nothing.
+                    self.counterfactual::<RECORDED>(i, pois, params, &With::<T> { copies: &capped })
                 } else {
-                    self.counterfactual(i, pois, params, &With::<T> { copies: &capped })
+                    self.counterfactual::<NO_BOUND>(i, pois, params, &With::<T> { copies: &capped })
                 };
                 self.cache_keys.extend_from_slice(&capped);
                 self.cache_values.push(value);
@@ -630,6 +702,17 @@ impl RewardEngine {
         value
     }
 }
+
+/// How [`RewardEngine::counterfactual`] may pass over blocks (with `Max`): every block
+/// computed.
+const NO_BOUND: u8 = 0;
+/// A block's real value bounds its changed one: removing a rover (D) lowers no value.
+const REAL_BOUND: u8 = 1;
+/// Every block computed, and its value kept ([`RewardEngine::with_partners`]'s full team).
+const RECORD: u8 = 2;
+/// The values [`RECORD`] kept bound the changed ones (a D++ sweep vector of at most the full
+/// team's copies of every type).
+const RECORDED: u8 = 3;
 
 /// A change to the team at the (POI, state) blocks one rover observes, for
 /// [`RewardEngine::counterfactual`]: a type per change, so that each is compiled into its

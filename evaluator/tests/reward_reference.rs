@@ -248,6 +248,34 @@ fn heterogeneous_team_needs_every_type() {
     }
 }
 
+/// Regression for a D++ sweep bounded by the full team's counterfactual where the sweep adds
+/// more of a type than the team has (Algorithm 4 adds one of every type in turn). req [3, 2];
+/// rovers 0 and 1 of type 0, three of type 1 far away; a POI of value 4. Rover 0 is at distance
+/// 2 at t = 0, beside rover 1 (1.5), and at distance 1 at t = 1, alone. The full team's
+/// counterfactual (one more of type 0, two of type 1) meets the requirement only at t = 0; the
+/// sweep's fourth step (two of each type) meets it at t = 1 too, where all five distances are
+/// 1: `Dpp = (4 / 1 - 0) / 4 = 1`, `c = 4`. Bounded by the full team's values, t = 1 would be
+/// passed over (4 / 1.9 / 4 instead).
+#[test]
+fn regression_dpp_sweep_past_the_full_team_of_a_type() {
+    let far = [[50.0, 50.0], [60.0, 50.0], [70.0, 50.0]];
+    let state = |rover0: [f32; 2], rover1: [f32; 2]| [vec![rover0, rover1], far.to_vec()].concat();
+    let case = Case {
+        pois: vec![(0.0, 0.0, 4.0)],
+        states: vec![state([2.0, 0.0], [0.0, 1.5]), state([1.0, 0.0], [30.0, 0.0])],
+        types: vec![0, 0, 1, 1, 1],
+        params: RewardParams::with_requirements(vec![3, 2]),
+    };
+    let (g, out) = case.fast(RewardKind::Dpp);
+    assert_eq!((g, out[0].d, out[0].dpp, out[0].c, out[0].g_calls), (0.0, 0.0, 1.0, 4, 7));
+    let (_, general) = case.general(RewardKind::Dpp);
+    let reference = case.reference();
+    for (i, ((f, s), r)) in out.iter().zip(&general).zip(&reference).enumerate() {
+        assert_eq!((f.dpp.to_bits(), f.c, f.g_computed), (s.dpp.to_bits(), s.c, s.g_computed), "rover {i}");
+        assert!(close(f.dpp, r.dpp, 4.0) && f.c == r.c, "rover {i}: {f:?} {r:?}");
+    }
+}
+
 #[test]
 fn team_too_small_for_the_requirement_scores_zero_and_team_of_one_gets_d() {
     let case = homogeneous(3, vec![(0.0, 0.0, 5.0)], vec![vec![[1.0, 0.0]]]);
