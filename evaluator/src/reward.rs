@@ -177,8 +177,8 @@ pub struct RewardEngine {
     one: one_type::OneType,
     /// Never take the one-type path, nor a constant number of types, nor the full team's
     /// specialised observation (`observation_full`), nor D's real values where the rover is
-    /// not among the nearest (`observation_without`'s `KEPT`); tests check that the paths give
-    /// the same bits.
+    /// not among the nearest (`observation_without`'s `KEPT`), nor the bounds that pass over
+    /// blocks (`counterfactual`'s `BOUND`); tests check that the paths give the same bits.
     general_only: bool,
 }
 
@@ -189,7 +189,8 @@ impl RewardEngine {
 
     /// An engine that always takes the general path, for any number of types (not the
     /// one-type path, nor the one for a constant number of types, nor the full team's
-    /// observation without checks, nor D's shortcut): the same bits, slower.
+    /// observation without checks, nor D's shortcut, nor the counterfactuals' bounds): the
+    /// same bits, slower.
     /// For tests of the faster paths.
     #[doc(hidden)]
     pub fn general_only() -> RewardEngine {
