@@ -38,8 +38,10 @@ WORDS = {
     "fig5.3": "Agrees in kind, not in size: D++ ends about 44% above D (the thesis: up to 100%; at no recorded "
     "generation is it more than 55% above), and G and D never reach 90% of D++'s final mean, so 'about 4x faster' "
     "is if anything an understatement. As in fig5.9, teams of random policies often meet the coupling here (71% "
-    "score G > 0, `random_teams` with this folder's `config.toml`), so D has a signal from the first generation; "
-    "that may be why its gap to D++ is smaller than the thesis', which this reproduction has not tested.",
+    "score G > 0, `random_teams` with this folder's `config.toml`), so D has a signal from the first generation. "
+    "That is not why its gap to D++ is smaller than the thesis': with the rovers starting anywhere in the world "
+    "(the variant below) 42% of random teams score (their mean G 1.4, against 4.1), G and D end where they did, and "
+    "D++ ends lower, 22% above D. As with fig5.9's 10 x 10 box, a start from which random teams score less often gives D++ a smaller lead, not a larger one.",
     "fig5.4": "Agrees: the champion team moves in small groups that observe POIs together.",
     "fig5.5": "Agrees: G and D stay low while D++ learns, ending about 2.4x higher.",
     "fig5.6": "Agrees: the average calls to G per agent evaluation fall fastest in the first 500 generations, "
@@ -63,6 +65,9 @@ WORDS = {
 # Variants of a figure's experiment (scripts/ablations/, run by scripts/reproduce.sh into
 # results/<name>/), each with the one thing it changes.
 ABLATIONS = {
+    "fig5.3": [
+        ("fig5.3-box30", "rovers start anywhere in the 30 x 30 world (`start_box = 30`)"),
+    ],
     "fig5.9": [
         ("fig5.9-no-initial", "states t = 1..=T only (`include_initial = false`)"),
         ("fig5.9-box10", "rovers start in a 10 x 10 box (`start_box = 10`)"),
