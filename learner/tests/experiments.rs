@@ -419,43 +419,43 @@ fn committed_fig4_2_is_reproduced_bit_for_bit() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// Every committed results folder holds the experiment that `scripts/reproduce.sh` runs into
-/// it, resolved: `results/<name>/config.toml` is what the preset `<name>` (or, for a variant,
+/// Every preset's and variant's committed folder holds the experiment that
+/// `scripts/reproduce.sh` runs into it, resolved: `results/<name>/config.toml` is what the preset `<name>` (or, for a variant,
 /// `scripts/ablations/<name>.toml`) resolves to today, and it resolves to itself, so
 /// `stepstone run config.toml` repeats the run it describes. A default or field changed since
 /// a folder was computed fails here, naming the folder to run again.
 #[test]
 fn committed_results_hold_their_experiments_resolved() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let mut folders: Vec<PathBuf> = std::fs::read_dir(root.join("results"))
+    let mut variants: Vec<String> = std::fs::read_dir(root.join("scripts/ablations"))
         .unwrap()
-        .map(|entry| entry.unwrap().path())
-        .filter(|path| path.join("config.toml").exists())
+        .filter_map(|entry| {
+            let path = entry.unwrap().path();
+            (path.extension()? == "toml").then(|| path.file_stem().unwrap().to_str().unwrap().to_string())
+        })
         .collect();
-    folders.sort();
-    let (mut presets, mut variants) = (0, 0);
-    for folder in &folders {
-        let name = folder.file_name().unwrap().to_str().unwrap();
-        let ablation = root.join(format!("scripts/ablations/{name}.toml"));
-        let (source, shown) = if ablation.exists() {
-            variants += 1;
-            (ablation.to_str().unwrap().to_string(), format!("scripts/ablations/{name}.toml"))
+    variants.sort();
+    assert!(!variants.is_empty(), "no variants in scripts/ablations/");
+    let resolve = |spec: &str| {
+        let experiment = Experiment::load(spec, &Overrides::default()).unwrap_or_else(|e| panic!("{spec}: {e}"));
+        stepstone::results::config_toml(&experiment)
+    };
+    // Every preset of SPEC section 7 and every variant has its folder. (Other folders, such as
+    // the `results/<date>-<name>/` of a run on this checkout, are not checked.)
+    let presets = stepstone::experiment::PRESETS.iter().map(|(name, _)| (name.to_string(), false));
+    for (name, variant) in presets.chain(variants.iter().map(|name| (name.clone(), true))) {
+        let (source, shown) = if variant {
+            let path = root.join(format!("scripts/ablations/{name}.toml"));
+            (path.to_str().unwrap().to_string(), format!("scripts/ablations/{name}.toml"))
         } else {
-            presets += 1;
-            (name.to_string(), format!("the preset {name}"))
+            (name.clone(), format!("the preset {name}"))
         };
-        let resolve = |spec: &str| {
-            let experiment = Experiment::load(spec, &Overrides::default()).unwrap_or_else(|e| panic!("{spec}: {e}"));
-            stepstone::results::config_toml(&experiment)
-        };
-        let committed = std::fs::read_to_string(folder.join("config.toml")).unwrap();
+        let config = root.join(format!("results/{name}/config.toml"));
         let again = format!("run `scripts/reproduce.sh {name}` again");
+        let committed = std::fs::read_to_string(&config).unwrap_or_else(|e| panic!("results/{name}: {e}: {again}"));
         assert_eq!(resolve(&source), committed, "results/{name}/config.toml is not {shown} resolved: {again}");
-        assert_eq!(resolve(folder.join("config.toml").to_str().unwrap()), committed, "results/{name}: {again}");
+        assert_eq!(resolve(config.to_str().unwrap()), committed, "results/{name}: {again}");
     }
-    // Every preset of SPEC section 7 and the variants of scripts/ablations/.
-    assert_eq!(presets, 12, "{folders:?}");
-    assert_eq!(variants, std::fs::read_dir(root.join("scripts/ablations")).unwrap().count(), "{folders:?}");
 }
 
 /// Short rover runs with the exact kernel against the files in `tests/golden` (see its
