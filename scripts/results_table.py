@@ -39,11 +39,11 @@ WORDS = {
     "generation is it more than 55% above), and G and D never reach 90% of D++'s final mean, so 'about 4x faster' "
     "is if anything an understatement. As in fig5.9, teams of random policies often meet the coupling here (71% "
     "score G > 0, `random_teams` with this folder's `config.toml`), so D has a signal from the first generation. "
-    "That is not why its gap to D++ is smaller than the thesis' (the variants below): G and D end at 33-36 "
-    "whether 86% of random teams score (from a 10 x 10 start box), 71% (the preset) or 42% (rovers starting "
-    "anywhere in the world; their mean G 1.4, against 4.1). D++ ends as high from the 10 x 10 box (46.4) and lower "
-    "from anywhere (40.7, 22% above D). So the gap does not follow the signal at the start; a start spread over "
-    "the whole world costs D++, not D.",
+    "That is not why its gap to D++ is smaller than the thesis' (the variants below): G ends at 35.1-35.6 and D "
+    "at 32.9-33.7 whether 86% of random teams score (from a 10 x 10 start box), 71% (the preset) or 42% (rovers "
+    "starting anywhere in the world; their mean G 1.4, against 4.1). D++ ends as high from the 10 x 10 box (46.4) "
+    "and lower from anywhere (40.7, 22% above D). So the gap does not follow the signal at the start; a start "
+    "spread over the whole world costs D++, not D.",
     "fig5.4": "Agrees: the champion team moves in small groups that observe POIs together.",
     "fig5.5": "Agrees: G and D stay low while D++ learns, ending about 2.4x higher.",
     "fig5.6": "Agrees: the average calls to G per agent evaluation fall fastest in the first 500 generations, "
