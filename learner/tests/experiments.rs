@@ -420,21 +420,21 @@ fn committed_fig4_2_is_reproduced_bit_for_bit() {
 }
 
 /// Every preset's and variant's committed folder holds the experiment that
-/// `scripts/reproduce.sh` runs into it, resolved: `results/<name>/config.toml` is what the preset `<name>` (or, for a variant,
-/// `scripts/ablations/<name>.toml`) resolves to today, and it resolves to itself, so
-/// `stepstone run config.toml` repeats the run it describes. A default or field changed since
-/// a folder was computed fails here, naming the folder to run again.
+/// `scripts/reproduce.sh` runs into it, resolved: `results/<name>/config.toml` is what the
+/// preset `<name>` (or, for a variant, `scripts/ablations/<name>.toml`) resolves to today, and
+/// it resolves to itself, so `stepstone run config.toml` repeats the run it describes. A
+/// default or field changed since a folder was computed fails here, naming the folder to run
+/// again.
 #[test]
 fn committed_results_hold_their_experiments_resolved() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let mut variants: Vec<String> = std::fs::read_dir(root.join("scripts/ablations"))
+    let variants: Vec<String> = std::fs::read_dir(root.join("scripts/ablations"))
         .unwrap()
         .filter_map(|entry| {
             let path = entry.unwrap().path();
             (path.extension()? == "toml").then(|| path.file_stem().unwrap().to_str().unwrap().to_string())
         })
         .collect();
-    variants.sort();
     assert!(!variants.is_empty(), "no variants in scripts/ablations/");
     let resolve = |spec: &str| {
         let experiment = Experiment::load(spec, &Overrides::default()).unwrap_or_else(|e| panic!("{spec}: {e}"));
@@ -445,8 +445,8 @@ fn committed_results_hold_their_experiments_resolved() {
     let presets = stepstone::experiment::PRESETS.iter().map(|(name, _)| (name.to_string(), false));
     for (name, variant) in presets.chain(variants.iter().map(|name| (name.clone(), true))) {
         let (source, shown) = if variant {
-            let path = root.join(format!("scripts/ablations/{name}.toml"));
-            (path.to_str().unwrap().to_string(), format!("scripts/ablations/{name}.toml"))
+            let file = format!("scripts/ablations/{name}.toml");
+            (root.join(&file).to_str().unwrap().to_string(), file)
         } else {
             (name.clone(), format!("the preset {name}"))
         };
