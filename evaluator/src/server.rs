@@ -275,11 +275,7 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
         if announced {
             let _ = wake.try_wait(|_| {});
         } else {
-            stepstone_shared::wire::wait_for_notification(
-                &wake,
-                Duration::from_millis(200),
-                stepstone_shared::wire::Notifiers::Several,
-            );
+            stepstone_shared::wire::wait_for_event(&wake, Duration::from_millis(200));
         }
         worked = false;
         drain_worlds(&worlds, &mut evaluators, &mut learner, options.kernel);

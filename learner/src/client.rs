@@ -175,7 +175,6 @@ impl Client {
             stepstone_shared::wire::wait_for_notification(
                 &self.wake,
                 next_check.saturating_duration_since(now).max(Duration::from_millis(1)),
-                stepstone_shared::wire::Notifiers::Several,
             );
         }
     }

@@ -32,8 +32,8 @@ use iceoryx2::prelude::*;
 use stepstone_evaluator::server::{SPAWNED_NICE, process_alive, shm_free_bytes};
 use stepstone_evaluator::{Kernel, Trajectory, World};
 use stepstone_shared::wire::{
-    BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, SHUTDOWN, ServiceNames,
-    Sizing, VERSION, WORLD_BYTES, WORLD_LOANS, WireError, WorldHeader, find_run_files, remove_run_files,
+    BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, ResultHeader, ResultKind, SHUTDOWN, ServiceNames, Sizing,
+    VERSION, WORLD_BYTES, WORLD_LOANS, WireError, WorldHeader, find_run_files, remove_run_files,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -578,7 +578,7 @@ fn dispatch(shared: &Shared, listener: &iceoryx2::port::listener::Listener<Ipc>)
         if shared.lock().shutting_down {
             return;
         }
-        stepstone_shared::wire::wait_for_notification(listener, Duration::from_millis(20), Notifiers::Several);
+        stepstone_shared::wire::wait_for_event(listener, Duration::from_millis(20));
         if let Err(e) = drain(shared) {
             shared.lock().dispatcher_error = Some(e);
             shared.changed.notify_all();
@@ -1080,9 +1080,7 @@ impl PoolSession {
                     // (a result another thread drained meanwhile is in `pending` by then); a
                     // lost batch, or a rejection the dispatcher took, is seen at the timeout.
                     drop(state);
-                    // One part (the standard batch): one evaluator notifies, once per wait.
-                    let notifiers = if parts.len() == 1 { Notifiers::One } else { Notifiers::Several };
-                    stepstone_shared::wire::wait_for_notification(&self.done, Duration::from_millis(20), notifiers);
+                    stepstone_shared::wire::wait_for_event(&self.done, Duration::from_millis(20));
                 }
             }
             if !resend.is_empty() {

@@ -8,8 +8,8 @@ use iceoryx2::prelude::*;
 use stepstone::ipc::{PoolOptions, ProcessPool, files_of};
 use stepstone_evaluator::server::process_alive;
 use stepstone_shared::wire::{
-    BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, Notifiers, ResultHeader, ResultKind, ServiceNames, Sizing,
-    VERSION, WireError, WorldHeader, remove_run_files, wait_for_notification,
+    BatchHeader, DEFAULT_SIZING, Inbox, Ipc, Links, MAGIC, ResultHeader, ResultKind, ServiceNames, Sizing, VERSION,
+    WireError, WorldHeader, remove_run_files, wait_for_event, wait_for_notification,
 };
 use stepstone_shared::{AgentOutcome, Domain, RewardKind};
 
@@ -769,25 +769,13 @@ fn an_unused_world_is_forgotten_and_served_again_once_sent_again() {
     assert_eq!(outcomes, outcomes_again);
 }
 
-/// Leaves the state a drain that races two notifications can leave behind: the listener's
-/// shared state says "notified" and its socket is empty (the datagram is taken here by hand).
-fn raced_notification(
-    notifier: &iceoryx2::port::notifier::Notifier<Ipc>,
-    listener: &iceoryx2::port::listener::Listener<Ipc>,
-) {
-    notifier.notify().unwrap();
-    // SAFETY: the descriptor is the listener's, open for the call; `recv` writes at most 32
-    // bytes into the 32-byte buffer.
-    let taken = unsafe {
-        let mut buffer = [0u8; 32];
-        libc::recv(listener.file_descriptor().native_handle(), buffer.as_mut_ptr().cast(), 32, libc::MSG_DONTWAIT)
-    };
-    assert_eq!(taken, 1, "the notification's datagram");
-}
-
+/// The run's events ([`stepstone_shared::futex`]): a wait ends at its timeout, at once on a
+/// notification sent before it (and takes it), and never sleeps through one. Two threads that
+/// hand a notification back and forth sleep and wake on every round: a lost wake-up would
+/// hold a round for the whole long timeout.
 #[test]
-fn waits_end_on_a_notification_or_at_the_timeout() {
-    let service = format!("wait-test-{}", std::process::id());
+fn run_event_waits_end_on_a_notification_or_at_the_timeout() {
+    let service = format!("event-test-{}", std::process::id());
     // Declared first, so dropped last (after the node), also when an assertion fails.
     let _clean = CleanFiles(service.clone());
     let names = ServiceNames::new(&service).unwrap();
@@ -796,25 +784,21 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
     let listener = links.result_ready.listener_builder().create().unwrap();
     let notifier = links.result_ready.notifier_builder().create().unwrap();
     let long = Duration::from_secs(20);
-    // Nothing sent: the wait lasts its timeout (rounded up to whole milliseconds).
+    // Nothing sent: the wait lasts its timeout.
     let start = Instant::now();
-    wait_for_notification(&listener, Duration::from_micros(30_500), Notifiers::Several);
+    wait_for_event(&listener, Duration::from_micros(30_500));
     let waited = start.elapsed();
-    assert!(waited >= Duration::from_millis(31) && waited < long, "waited {waited:?}");
+    assert!(waited >= Duration::from_micros(30_500) && waited < long, "waited {waited:?}");
     // A notification sent before the wait: it returns at once and takes it, so the next
     // wait sleeps again.
     notifier.notify().unwrap();
     let start = Instant::now();
-    wait_for_notification(&listener, long, Notifiers::Several);
+    wait_for_event(&listener, long);
     assert!(start.elapsed() < Duration::from_secs(5));
     assert_eq!(listener.try_wait(|_| {}).unwrap(), 0, "the wait took the notification");
-    // The state a drain that races a notifier can leave behind: the listener's shared state
-    // says "notified", its socket is empty (its datagram taken here by hand). Notifiers then
-    // send nothing on the socket: the wait must not sleep on it.
-    raced_notification(&notifier, &listener);
     let start = Instant::now();
-    wait_for_notification(&listener, long, Notifiers::Several);
-    assert!(start.elapsed() < Duration::from_secs(5), "the wait slept on a notification already recorded");
+    wait_for_event(&listener, Duration::from_millis(20));
+    assert!(start.elapsed() >= Duration::from_millis(20), "a taken notification ended a wait");
     // Notifications from another thread during the waits, as fast as it can send them: no
     // wait sleeps through them.
     let stop = std::sync::atomic::AtomicBool::new(false);
@@ -827,7 +811,7 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
         let slowest = (0..20_000)
             .map(|_| {
                 let start = Instant::now();
-                wait_for_notification(&listener, Duration::from_secs(2), Notifiers::Several);
+                wait_for_event(&listener, Duration::from_secs(2));
                 start.elapsed()
             })
             .max();
@@ -835,23 +819,99 @@ fn waits_end_on_a_notification_or_at_the_timeout() {
         assert!(slowest < Some(Duration::from_secs(1)), "a wait slept through notifications: {slowest:?}");
     });
     let _ = listener.try_wait(|_| {});
-    // With one notifier: a notification ends the wait at once and is taken.
+    // Ping-pong over two event services, a thread on each side: every round is a sleep and a
+    // wake-up (or a notification that comes just before the sleep).
+    let back = Links::session_done(&node, &names, &DEFAULT_SIZING, 1, true).unwrap();
+    let back_listener = back.listener_builder().create().unwrap();
+    let back_notifier = back.notifier_builder().create().unwrap();
+    let rounds = 5_000;
+    let slowest = std::thread::scope(|scope| {
+        scope.spawn(|| {
+            for _ in 0..rounds {
+                wait_for_event(&listener, long);
+                back_notifier.notify().unwrap();
+            }
+        });
+        (0..rounds)
+            .map(|_| {
+                let start = Instant::now();
+                notifier.notify().unwrap();
+                wait_for_event(&back_listener, long);
+                start.elapsed()
+            })
+            .max()
+    });
+    assert!(slowest < Some(Duration::from_secs(5)), "a round waited for its timeout: {slowest:?}");
+}
+
+/// Leaves the state a drain that races two notifications can leave behind: the listener's
+/// shared state says "notified" and its socket is empty (the datagram is taken here by hand).
+fn raced_notification(
+    notifier: &iceoryx2::port::notifier::Notifier<ipc_threadsafe::Service>,
+    listener: &iceoryx2::port::listener::Listener<ipc_threadsafe::Service>,
+) {
+    notifier.notify().unwrap();
+    // SAFETY: the descriptor is the listener's, open for the call; `recv` writes at most 32
+    // bytes into the 32-byte buffer.
+    let taken = unsafe {
+        let mut buffer = [0u8; 32];
+        libc::recv(listener.file_descriptor().native_handle(), buffer.as_mut_ptr().cast(), 32, libc::MSG_DONTWAIT)
+    };
+    assert_eq!(taken, 1, "the notification's datagram");
+}
+
+/// The fitness service's events (a Unix socket, `ipc::Service`, shared with Python clients;
+/// here its thread-safe twin, the same events, for the notifying thread), waited on with a
+/// `poll` ([`wait_for_notification`]): as above, and a raced drain's state does not make a
+/// wait sleep through the notification it recorded.
+#[test]
+fn socket_waits_end_on_a_notification_or_at_the_timeout() {
+    let service = format!("wait-test-{}", std::process::id());
+    // Declared first, so dropped last (after the node), also when an assertion fails.
+    let _clean = CleanFiles(service.clone());
+    let names = ServiceNames::new(&service).unwrap();
+    let node = NodeBuilder::new().config(&names.config().unwrap()).create::<ipc_threadsafe::Service>().unwrap();
+    let event_name: ServiceName = names.name("wake").as_str().try_into().unwrap();
+    let events = node.service_builder(&event_name).event().open_or_create().unwrap();
+    let listener = events.listener_builder().create().unwrap();
+    let notifier = events.notifier_builder().create().unwrap();
+    let long = Duration::from_secs(20);
+    // Nothing sent: the wait lasts its timeout (rounded up to whole milliseconds).
+    let start = Instant::now();
+    wait_for_notification(&listener, Duration::from_micros(30_500));
+    let waited = start.elapsed();
+    assert!(waited >= Duration::from_millis(31) && waited < long, "waited {waited:?}");
+    // A notification sent before the wait: it returns at once and takes it.
     notifier.notify().unwrap();
     let start = Instant::now();
-    wait_for_notification(&listener, long, Notifiers::One);
+    wait_for_notification(&listener, long);
     assert!(start.elapsed() < Duration::from_secs(5));
     assert_eq!(listener.try_wait(|_| {}).unwrap(), 0, "the wait took the notification");
-    // The raced state again: a wait for one notifier does not look for it (that look costs
-    // two system calls on every batch) and lasts its timeout, then clears it, so the next
-    // notification wakes the next wait.
+    // The state a drain that races a notifier can leave behind: the listener's shared state
+    // says "notified", its socket is empty (its datagram taken here by hand). Notifiers then
+    // send nothing on the socket: the wait must not sleep on it.
     raced_notification(&notifier, &listener);
     let start = Instant::now();
-    wait_for_notification(&listener, Duration::from_millis(40), Notifiers::One);
-    assert!(start.elapsed() >= Duration::from_millis(40), "the wait did not sleep: {:?}", start.elapsed());
-    notifier.notify().unwrap();
-    let start = Instant::now();
-    wait_for_notification(&listener, long, Notifiers::One);
-    assert!(start.elapsed() < Duration::from_secs(5), "the raced state was not cleared");
+    wait_for_notification(&listener, long);
+    assert!(start.elapsed() < Duration::from_secs(5), "the wait slept on a notification already recorded");
+    // Notifications from another thread during the waits, as fast as it can send them.
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                notifier.notify().unwrap();
+            }
+        });
+        let slowest = (0..20_000)
+            .map(|_| {
+                let start = Instant::now();
+                wait_for_notification(&listener, Duration::from_secs(2));
+                start.elapsed()
+            })
+            .max();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        assert!(slowest < Some(Duration::from_secs(1)), "a wait slept through notifications: {slowest:?}");
+    });
 }
 
 /// A process that says hello on a run's results but has no inbox (an evaluator of another

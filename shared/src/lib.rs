@@ -5,6 +5,7 @@
 //! evaluator and the learner both depend on it; it depends on neither.
 
 pub mod config;
+pub mod futex;
 pub mod outcome;
 pub mod rng;
 pub mod score;

@@ -359,7 +359,7 @@ impl Sizing {
     }
 }
 
-pub type Ipc = ipc_threadsafe::Service;
+pub type Ipc = crate::futex::Service;
 
 /// The largest event id of the run's event services: only the default id 0 is sent. (The
 /// default, 255, made every wait swap four words of ids, each a cache line the other process
@@ -481,16 +481,13 @@ impl Links {
     }
 }
 
-/// Who may notify the listener while a caller waits: what [`wait_for_notification`] must
-/// guard against.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Notifiers {
-    /// One notification at most is on its way (a session with one batch in flight): a drain
-    /// cannot race two notifiers. Should the race have happened anyway (a notifier stalled
-    /// for a whole batch between its two steps), the wait lasts its timeout, once.
-    One,
-    /// Several notifiers, or several notifications, may overlap.
-    Several,
+/// Waits on a listener of the run's services until a notification comes or `timeout` has
+/// passed, and takes the notifications there are ([`crate::futex`]: the wait is a
+/// `FUTEX_WAIT`, a notification to a listener that does not sleep costs no system call).
+pub fn wait_for_event(listener: &iceoryx2::port::listener::Listener<Ipc>, timeout: std::time::Duration) {
+    // An interrupted or failed wait ends like a timeout: every caller waits in a loop that
+    // looks at what it waits for.
+    let _ = listener.timed_wait(|_| {}, timeout);
 }
 
 /// Waits until `listener` has a notification or `timeout` has passed, then takes every
@@ -499,11 +496,12 @@ pub enum Notifiers {
 /// listener's socket to blocking and sets its timeout before each wait, and back to
 /// non-blocking for the drain after it (four `fcntl` and a `setsockopt` per wait, on every
 /// batch); a `poll` of the socket leaves it non-blocking. A signal ends the wait early, as it
-/// does `timed_wait`'s.
+/// does `timed_wait`'s. For listeners whose events are a Unix socket (`ipc::Service`: the
+/// fitness service's, which Python clients share); the run's own services wait with
+/// [`wait_for_event`].
 pub fn wait_for_notification<S: iceoryx2::service::Service>(
     listener: &iceoryx2::port::listener::Listener<S>,
     timeout: std::time::Duration,
-    notifiers: Notifiers,
 ) where
     iceoryx2::port::listener::Listener<S>: FileDescriptorBased,
 {
@@ -513,9 +511,8 @@ pub fn wait_for_notification<S: iceoryx2::service::Service>(
     // `timed_wait` returns at once on that state, a `poll` would sleep through the
     // notifications that follow, until the timeout. The drain resets that state, and the
     // notifications it counts (they are recorded before anything is sent) mean there is no
-    // need to wait. With one notification at most on its way no drain races two, and the
-    // drain's two system calls (about 1.5 us here, on every batch) are left out.
-    if notifiers == Notifiers::Several && !matches!(listener.try_wait(|_| {}), Ok(0)) {
+    // need to wait.
+    if !matches!(listener.try_wait(|_| {}), Ok(0)) {
         return;
     }
     // SAFETY: the descriptor stays owned by `listener`, which outlives the call; `poll` only

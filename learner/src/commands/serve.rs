@@ -147,11 +147,7 @@ pub fn serve(
             log("stopping");
             return Ok(());
         }
-        stepstone_shared::wire::wait_for_notification(
-            &wake,
-            Duration::from_millis(200),
-            stepstone_shared::wire::Notifiers::Several,
-        );
+        stepstone_shared::wire::wait_for_notification(&wake, Duration::from_millis(200));
         while let Ok(Some(sample)) = inbox.receive() {
             let h = *sample.user_header();
             let verdict = check(&h, sample.payload(), n, nw);
