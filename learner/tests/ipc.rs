@@ -769,6 +769,28 @@ fn an_unused_world_is_forgotten_and_served_again_once_sent_again() {
     assert_eq!(outcomes, outcomes_again);
 }
 
+/// Waits 20,000 times with `wait` (each up to 2 s) while another thread calls `notify` as fast
+/// as it can: no wait may sleep through the notifications.
+fn no_wait_sleeps_through_a_stream(notify: impl Fn() + Sync, wait: impl Fn(Duration)) {
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                notify();
+            }
+        });
+        let slowest = (0..20_000)
+            .map(|_| {
+                let start = Instant::now();
+                wait(Duration::from_secs(2));
+                start.elapsed()
+            })
+            .max();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        assert!(slowest < Some(Duration::from_secs(1)), "a wait slept through notifications: {slowest:?}");
+    });
+}
+
 /// The run's events ([`stepstone_shared::futex`]): a wait ends at its timeout, at once on a
 /// notification sent before it (and takes it), and never sleeps through one. Two threads that
 /// hand a notification back and forth sleep and wake on every round: a lost wake-up would
@@ -799,25 +821,8 @@ fn run_event_waits_end_on_a_notification_or_at_the_timeout() {
     let start = Instant::now();
     wait_for_event(&listener, Duration::from_millis(20));
     assert!(start.elapsed() >= Duration::from_millis(20), "a taken notification ended a wait");
-    // Notifications from another thread during the waits, as fast as it can send them: no
-    // wait sleeps through them.
-    let stop = std::sync::atomic::AtomicBool::new(false);
-    std::thread::scope(|scope| {
-        scope.spawn(|| {
-            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                notifier.notify().unwrap();
-            }
-        });
-        let slowest = (0..20_000)
-            .map(|_| {
-                let start = Instant::now();
-                wait_for_event(&listener, Duration::from_secs(2));
-                start.elapsed()
-            })
-            .max();
-        stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        assert!(slowest < Some(Duration::from_secs(1)), "a wait slept through notifications: {slowest:?}");
-    });
+    // Notifications from another thread during the waits: no wait sleeps through them.
+    no_wait_sleeps_through_a_stream(|| notifier.notify().map(drop).unwrap(), |t| wait_for_event(&listener, t));
     let _ = listener.try_wait(|_| {});
     // Ping-pong over two event services, a thread on each side: every round is a sleep and a
     // wake-up (or a notification that comes just before the sleep).
@@ -894,24 +899,7 @@ fn socket_waits_end_on_a_notification_or_at_the_timeout() {
     let start = Instant::now();
     wait_for_notification(&listener, long);
     assert!(start.elapsed() < Duration::from_secs(5), "the wait slept on a notification already recorded");
-    // Notifications from another thread during the waits, as fast as it can send them.
-    let stop = std::sync::atomic::AtomicBool::new(false);
-    std::thread::scope(|scope| {
-        scope.spawn(|| {
-            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                notifier.notify().unwrap();
-            }
-        });
-        let slowest = (0..20_000)
-            .map(|_| {
-                let start = Instant::now();
-                wait_for_notification(&listener, Duration::from_secs(2));
-                start.elapsed()
-            })
-            .max();
-        stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        assert!(slowest < Some(Duration::from_secs(1)), "a wait slept through notifications: {slowest:?}");
-    });
+    no_wait_sleeps_through_a_stream(|| notifier.notify().map(drop).unwrap(), |t| wait_for_notification(&listener, t));
 }
 
 /// A process that says hello on a run's results but has no inbox (an evaluator of another

@@ -125,57 +125,41 @@ impl FutexWord {
     }
 }
 
-/// The notifier's side: the word in the listener's state, which the notifier's storage maps
-/// for as long as the notifier lives.
+/// Either side's hold on the word in the listener's shared state: the notifier's
+/// ([`HandlerInterface`]) and the listener's ([`WaiterInterface`]). The iceoryx2 notifier or
+/// listener that owns it also owns the storage that maps the word, so the word outlives it.
 #[derive(Debug)]
-pub struct FutexHandle {
+pub struct FutexTrigger {
     word: NonNull<FutexWord>,
 }
 
-// SAFETY: the word is atomics only, and the mapping outlives the handle (it is owned by the
-// same iceoryx2 notifier).
-unsafe impl Send for FutexHandle {}
+// SAFETY: the word is atomics only, and its mapping outlives the trigger (see the type).
+unsafe impl Send for FutexTrigger {}
 // SAFETY: as for `Send`.
-unsafe impl Sync for FutexHandle {}
+unsafe impl Sync for FutexTrigger {}
 
-impl Abandonable for FutexHandle {
+impl Abandonable for FutexTrigger {
     unsafe fn abandon_in_place(_this: NonNull<Self>) {}
 }
 
-impl<E: EventState, S: DynamicStorage<State<E, FutexWord>>> HandlerInterface<E, FutexWord, S> for FutexHandle {
-    fn open(_name: &FileName, _config: &Configuration, word: &FutexWord) -> Result<Self, NotifierOpenError> {
-        Ok(FutexHandle { word: NonNull::from(word) })
-    }
-
-    fn notify(&self) -> Result<(), NotifierNotifyError> {
-        // SAFETY: see the type: the mapping lives as long as `self`.
-        unsafe { self.word.as_ref() }.post()
-    }
-}
-
-/// The listener's side: the word it created in its own state.
-#[derive(Debug)]
-pub struct FutexWaiter {
-    word: NonNull<FutexWord>,
-}
-
-// SAFETY: as for `FutexHandle`: the listener's storage owns the mapping.
-unsafe impl Send for FutexWaiter {}
-// SAFETY: as for `Send`.
-unsafe impl Sync for FutexWaiter {}
-
-impl Abandonable for FutexWaiter {
-    unsafe fn abandon_in_place(_this: NonNull<Self>) {}
-}
-
-impl FutexWaiter {
+impl FutexTrigger {
     fn word(&self) -> &FutexWord {
         // SAFETY: see the type.
         unsafe { self.word.as_ref() }
     }
 }
 
-impl<E: EventState, S: DynamicStorage<State<E, FutexWord>>> WaiterInterface<E, FutexWord, S> for FutexWaiter {
+impl<E: EventState, S: DynamicStorage<State<E, FutexWord>>> HandlerInterface<E, FutexWord, S> for FutexTrigger {
+    fn open(_name: &FileName, _config: &Configuration, word: &FutexWord) -> Result<Self, NotifierOpenError> {
+        Ok(FutexTrigger { word: NonNull::from(word) })
+    }
+
+    fn notify(&self) -> Result<(), NotifierNotifyError> {
+        self.word().post()
+    }
+}
+
+impl<E: EventState, S: DynamicStorage<State<E, FutexWord>>> WaiterInterface<E, FutexWord, S> for FutexTrigger {
     const IS_FILE_DESCRIPTOR_BASED: bool = false;
 
     unsafe fn remove(_name: &FileName, _config: &Configuration) -> Result<bool, NamedConceptRemoveError> {
@@ -193,7 +177,7 @@ impl<E: EventState, S: DynamicStorage<State<E, FutexWord>>> WaiterInterface<E, F
         word: &mut MaybeUninit<FutexWord>,
     ) -> Result<Self, ListenerCreateError> {
         let word = word.write(FutexWord { posts: AtomicU32::new(0), sleepers: AtomicU32::new(0) });
-        Ok(FutexWaiter { word: NonNull::from(&*word) })
+        Ok(FutexTrigger { word: NonNull::from(&*word) })
     }
 
     fn try_wait(&self) -> Result<(), ListenerWaitError> {
@@ -218,7 +202,7 @@ impl<E: EventState, S: DynamicStorage<State<E, FutexWord>>> WaiterInterface<E, F
 type Storage = dynamic_storage::recommended::Ipc<State<RelocatableCountingBitSet, FutexWord>>;
 
 /// Events whose trigger is a futex (see the module).
-pub type FutexEvent = EventImpl<RelocatableCountingBitSet, FutexWord, Storage, FutexHandle, FutexWaiter>;
+pub type FutexEvent = EventImpl<RelocatableCountingBitSet, FutexWord, Storage, FutexTrigger, FutexTrigger>;
 
 /// `iceoryx2::service::ipc_threadsafe::Service` with [`FutexEvent`] events.
 #[derive(Debug, Clone)]
