@@ -263,9 +263,10 @@ fn serve_on(options: &ServeOptions, names: &ServiceNames) -> Result<(), String> 
         if node.wait(Duration::ZERO).is_err() || hung_up() {
             break;
         }
-        // Right after work, poll for the next batch a little (a wake-up across cores costs
-        // 20-35 us here); otherwise block until a batch is announced, or until it is time to
-        // check on the learner.
+        // Right after work, poll for the next batch a little (a sleep and a wake-up across
+        // cores cost about 6 us of CPU here, and their latency grows on a loaded host; a
+        // batch announced during the poll costs its notifier no system call); otherwise
+        // block until a batch is announced, or until it is time to check on the learner.
         let spin_until = Instant::now() + Duration::from_micros(if worked { 50 } else { 0 });
         let mut announced = false;
         while Instant::now() < spin_until && !announced {
