@@ -4,14 +4,14 @@
 //! Every batch costs two notifications: an evaluator's outcome to the session thread that
 //! waits for it, and the session's next batch to the evaluator. Over the socket each is a
 //! `sendto`, and each wait a `poll` and a `recvfrom`, even when the other side is busy and
-//! will look anyway. Here a notification is an atomic increment, with a `FUTEX_WAKE` only
+//! will look anyway. Here a notification is an atomic store, with a `FUTEX_WAKE` only
 //! when the listener sleeps, and a wait is a `FUTEX_WAIT` with the wait's timeout (iceoryx2's
 //! own semaphore events wait with a timeout by polling, which a 2-core machine cannot spare).
 //!
-//! The protocol is the classic one: a notifier adds a post, then wakes if anybody sleeps; a
-//! waiter counts itself as a sleeper, then looks for a post, then sleeps only while the word
-//! still reads zero. Both sides use sequentially consistent operations, so either the
-//! notifier sees the sleeper or the sleeper sees the post. The word lives in the listener's
+//! The protocol is the classic one: a notifier sets the word, then wakes if anybody sleeps; a
+//! waiter counts itself as a sleeper, then looks at the word, then sleeps only while it still
+//! reads zero. Both sides use sequentially consistent operations, so either the notifier sees
+//! the sleeper or the sleeper sees the word set. The word lives in the listener's
 //! shared-memory state, which every notifier maps; a process that dies holds nothing (no lock),
 //! so `kill -9` on either side leaves the word usable. The iceoryx2 state around the trigger
 //! (the event bits and the pending/notified flag, `iceoryx2_cal::event::common`) is the same as
@@ -42,8 +42,9 @@ use iceoryx2_cal::*;
 #[derive(Debug)]
 #[repr(C)]
 pub struct FutexWord {
-    /// Notifications not yet taken by the listener (the futex word).
-    posts: AtomicU32,
+    /// 1 while a notification waits to be taken by the listener, else 0 (the futex word). A
+    /// flag, not a count: a listener takes every notification at once.
+    posted: AtomicU32,
     /// Listener threads inside (or about to enter) `FUTEX_WAIT`.
     sleepers: AtomicU32,
 }
@@ -52,20 +53,36 @@ pub struct FutexWord {
 unsafe impl ZeroCopySend for FutexWord {}
 
 impl FutexWord {
-    /// Takes every post; whether there was one.
-    fn take_all(&self) -> bool {
-        self.posts.swap(0, Ordering::SeqCst) != 0
+    /// Takes the notification; whether there was one.
+    fn take(&self) -> bool {
+        self.posted.swap(0, Ordering::SeqCst) != 0
     }
 
-    /// Waits until a post is there or `timeout` has passed (`None`: no limit), then takes all.
+    /// `futex(2)` on `posted` with `op` and `value`, and the timeout of `FUTEX_WAIT` (`None`:
+    /// no limit). Shared, not private: the other side is another process.
+    fn futex(&self, op: libc::c_int, value: u32, timeout: Option<Duration>) -> Result<(), i32> {
+        let spec = timeout.map(|left| libc::timespec {
+            tv_sec: left.as_secs().min(libc::time_t::MAX as u64) as libc::time_t,
+            tv_nsec: left.subsec_nanos() as libc::c_long,
+        });
+        let spec_ptr = spec.as_ref().map_or(std::ptr::null(), |s| s as *const libc::timespec);
+        // SAFETY: `posted` is a live, aligned u32 in memory this process maps; FUTEX_WAIT only
+        // reads it (and sleeps while it holds `value`), FUTEX_WAKE only wakes its sleepers;
+        // `spec_ptr` is null or points to `spec`, alive for the call.
+        let rc = unsafe { libc::syscall(libc::SYS_futex, self.posted.as_ptr(), op, value, spec_ptr, 0usize, 0u32) };
+        if rc < 0 { Err(std::io::Error::last_os_error().raw_os_error().unwrap_or(0)) } else { Ok(()) }
+    }
+
+    /// Waits until a notification is there or `timeout` has passed (`None`: no limit), and
+    /// takes it.
     fn wait(&self, timeout: Option<Duration>) -> Result<(), ListenerWaitError> {
-        if self.take_all() {
+        if self.take() {
             return Ok(());
         }
         let deadline = timeout.map(|t| std::time::Instant::now() + t);
         self.sleepers.fetch_add(1, Ordering::SeqCst);
         let outcome = loop {
-            if self.take_all() {
+            if self.take() {
                 break Ok(());
             }
             let left = match deadline {
@@ -75,26 +92,13 @@ impl FutexWord {
                 },
                 None => None,
             };
-            let spec = left.map(|left| libc::timespec {
-                tv_sec: left.as_secs().min(libc::time_t::MAX as u64) as libc::time_t,
-                tv_nsec: left.subsec_nanos() as libc::c_long,
-            });
-            let spec_ptr = spec.as_ref().map_or(std::ptr::null(), |s| s as *const libc::timespec);
-            // SAFETY: `posts` is a live, aligned u32 in memory this process maps; FUTEX_WAIT
-            // (shared, not private: the notifiers are other processes) only reads it and
-            // sleeps while it holds 0; `spec_ptr` is null or points to `spec`, alive here.
-            let rc = unsafe {
-                libc::syscall(libc::SYS_futex, self.posts.as_ptr(), libc::FUTEX_WAIT, 0u32, spec_ptr, 0usize, 0u32)
-            };
-            if rc != 0 {
-                match std::io::Error::last_os_error().raw_os_error() {
-                    // The word was not 0 any more, or the time is up: look again.
-                    Some(libc::EAGAIN) | Some(libc::ETIMEDOUT) => {}
-                    // A signal ends the wait, as it ended the socket's `poll` (the callers
-                    // wait in loops that look at what they wait for and at the stop flag).
-                    Some(libc::EINTR) => break Ok(()),
-                    _ => break Err(ListenerWaitError::InternalFailure),
-                }
+            match self.futex(libc::FUTEX_WAIT, 0, left) {
+                // Woken, the word was not 0 any more, or the time is up: look again.
+                Ok(()) | Err(libc::EAGAIN) | Err(libc::ETIMEDOUT) => {}
+                // A signal ends the wait, as it ended the socket's `poll` (the callers wait in
+                // loops that look at what they wait for and at the stop flag).
+                Err(libc::EINTR) => break Ok(()),
+                Err(_) => break Err(ListenerWaitError::InternalFailure),
             }
         };
         self.sleepers.fetch_sub(1, Ordering::SeqCst);
@@ -102,24 +106,10 @@ impl FutexWord {
     }
 
     fn post(&self) -> Result<(), NotifierNotifyError> {
-        // Saturating: a listener that never waits must not wrap the count to 0.
-        let _ = self.posts.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |p| Some(p.saturating_add(1)));
+        self.posted.store(1, Ordering::SeqCst);
         if self.sleepers.load(Ordering::SeqCst) != 0 {
-            // SAFETY: as in `wait`; FUTEX_WAKE wakes at most one thread sleeping on the word.
-            let rc = unsafe {
-                libc::syscall(
-                    libc::SYS_futex,
-                    self.posts.as_ptr(),
-                    libc::FUTEX_WAKE,
-                    1u32,
-                    std::ptr::null::<libc::timespec>(),
-                    0usize,
-                    0u32,
-                )
-            };
-            if rc < 0 {
-                return Err(NotifierNotifyError::InternalFailure);
-            }
+            // At most one sleeper: it takes the notification.
+            self.futex(libc::FUTEX_WAKE, 1, None).map_err(|_| NotifierNotifyError::InternalFailure)?;
         }
         Ok(())
     }
@@ -176,12 +166,12 @@ impl<E: EventState, S: DynamicStorage<State<E, FutexWord>>> WaiterInterface<E, F
         _config: &Configuration,
         word: &mut MaybeUninit<FutexWord>,
     ) -> Result<Self, ListenerCreateError> {
-        let word = word.write(FutexWord { posts: AtomicU32::new(0), sleepers: AtomicU32::new(0) });
+        let word = word.write(FutexWord { posted: AtomicU32::new(0), sleepers: AtomicU32::new(0) });
         Ok(FutexTrigger { word: NonNull::from(&*word) })
     }
 
     fn try_wait(&self) -> Result<(), ListenerWaitError> {
-        self.word().take_all();
+        self.word().take();
         Ok(())
     }
 
@@ -194,7 +184,7 @@ impl<E: EventState, S: DynamicStorage<State<E, FutexWord>>> WaiterInterface<E, F
     }
 
     fn empty_buffer(&self) -> Result<(), ListenerWaitError> {
-        self.word().take_all();
+        self.word().take();
         Ok(())
     }
 }
